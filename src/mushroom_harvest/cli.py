@@ -1,0 +1,143 @@
+"""The ``mushroom-harvest`` command.
+
+Subcommands live beside the stage they drive and are registered here; every user-facing error
+is a ``ConfigError`` printed as one line with a non-zero exit code, never a traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from .config import ConfigError, describe, load_config, save_config
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def cli() -> None:
+    """Robotic button-mushroom harvesting: Real2Sim2Real with MPPI uprooting planning."""
+
+
+# ----------------------------------------------------------------------------- config
+
+@cli.group("config")
+def config_group() -> None:
+    """Show, check or write the configuration (paper Tables I-IV)."""
+
+
+@config_group.command("show")
+def config_show() -> None:
+    """Every parameter with its default, allowed range and meaning."""
+    click.echo(describe())
+
+
+@config_group.command("check")
+@click.argument("path", type=click.Path(dir_okay=False))
+def config_check(path: str) -> None:
+    """Validate a configuration file."""
+    load_config(path)
+    click.echo(f"{path}: ok")
+
+
+@config_group.command("write")
+@click.argument("path", type=click.Path(dir_okay=False))
+def config_write(path: str) -> None:
+    """Write the default configuration to PATH (YAML)."""
+    from .config import Config
+
+    save_config(Config(), path)
+    click.echo(f"wrote {path}")
+
+
+# ----------------------------------------------------------------------------- scene
+
+@cli.group("scene")
+def scene_group() -> None:
+    """Create and check bed files."""
+
+
+@scene_group.command("generate")
+@click.option("--n", "n", type=int, default=8, show_default=True, help="number of mushrooms")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--size", type=(float, float), default=(0.30, 0.30), show_default=True, help="bed size (m)")
+@click.option("--cluster-probability", type=click.FloatRange(0, 1), default=0.4, show_default=True,
+              help="chance that a mushroom grows touching an earlier one")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="bed file (.yaml or .json)")
+def scene_generate(n: int, seed: int, size: tuple[float, float], cluster_probability: float, out: str) -> None:
+    """A seeded, realistic bed of harvest-size mushrooms."""
+    from .scene import generate_bed
+
+    scene = generate_bed(n, seed, size=size, cluster_probability=cluster_probability)
+    scene.save(out)
+    click.echo(f"wrote {out}: {len(scene.mushrooms)} mushrooms on a {size[0]} x {size[1]} m bed")
+
+
+@scene_group.command("check")
+@click.argument("path", type=click.Path(dir_okay=False))
+def scene_check(path: str) -> None:
+    """Validate a bed file."""
+    from .scene import load_scene
+
+    scene = load_scene(path)
+    click.echo(f"{path}: ok, {len(scene.mushrooms)} mushrooms")
+
+
+# ----------------------------------------------------------------------------- simulation
+
+def _sim_options(f):  # type: ignore[no-untyped-def]
+    f = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+                     help="configuration file (YAML); defaults: paper Tables I-IV")(f)
+    f = click.option("--scene", "scene_path", type=click.Path(dir_okay=False), default=None,
+                     help="bed file; default: one harvest-size mushroom")(f)
+    f = click.option("--target", type=int, default=None, help="id of the mushroom to grip (default: nearest "
+                                                             "the bed centre)")(f)
+    f = click.option("--friction", type=float, default=None, help="override the cap friction c_c")(f)
+    return f
+
+
+@cli.command("sim")
+@_sim_options
+@click.option("--video", type=click.Path(dir_okay=False), default="sim.mp4", show_default=True,
+              help="video file (.mp4 or .gif)")
+@click.option("--plot", type=click.Path(dir_okay=False), default=None,
+              help="also write a plot of stress, grip force and tilt (.png)")
+def sim_cmd(config_path: str | None, scene_path: str | None, target: int | None, friction: float | None,
+            video: str, plot: str | None) -> None:
+    """A scripted interaction, rendered headless: the gripper closes on a cap, pulls, bends."""
+    from .sim.demo import run_scripted_demo
+
+    result = run_scripted_demo(config_path, scene_path, target, friction, video, plot)
+    click.echo(result.summary())
+
+
+@cli.command("demo")
+@click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
+def demo_cmd(out: str) -> None:
+    """The main job. Until the harvesting loop lands: the simulation demo at cap friction 0.3
+    (the gripper slips on a pure pull, then bends the mushroom free)."""
+    from .sim.demo import run_scripted_demo
+
+    Path(out).mkdir(parents=True, exist_ok=True)
+    result = run_scripted_demo(None, None, None, None, str(Path(out) / "sim.mp4"), str(Path(out) / "sim.png"))
+    click.echo(result.summary())
+    click.echo(f"wrote {out}/sim.mp4 and {out}/sim.png")
+
+
+def main() -> None:
+    """Entry point: one clear line and exit code 2 for any malformed input."""
+    try:
+        cli.main(standalone_mode=False)
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":
+    main()

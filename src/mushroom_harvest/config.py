@@ -1,0 +1,267 @@
+"""All parameters of the system, with the paper's Tables I-IV as defaults.
+
+Every physical value is in SI units and its name says the unit where a reader could doubt.
+A configuration is a tree of frozen dataclasses; each field carries a one-line meaning and the
+range it must lie in (``_field``). ``Config.from_dict`` rejects unknown keys, wrong types and
+out-of-range values (zero, negative, NaN where those make no sense) with a single
+``ConfigError`` line that names the key, the value and the allowed range.
+
+YAML layout (every key optional, the defaults fill the rest)::
+
+    mushroom: {young_modulus_Pa: 3.0e4, yield_stress_Pa: 8.0e3, ...}
+    gripper:  {max_opening_m: 0.08, ...}
+    sim:      {physics_dt_s: 0.001, control_dt_s: 0.01, ...}
+    cost:     {w_dist: 8.0, w_goal: 12.0, w_force: 0.005, w_stress: 1.0e-4, ...}
+    mppi:     {samples: 60, horizon: 20, ...}
+
+Run ``mushroom-harvest config show`` to print every key with its meaning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration or data file is malformed; the message is one line meant for a user."""
+
+
+def _field(default: Any, doc: str, lo: float | None = None, hi: float | None = None,
+           lo_open: bool = True, choices: tuple[str, ...] | None = None) -> Any:
+    """A dataclass field with its meaning and allowed range (``lo < x <= hi`` by default)."""
+    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi,
+                                            "lo_open": lo_open, "choices": choices})
+
+
+def _range_text(meta: dict[str, Any]) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(meta["choices"])
+    lo, hi = meta.get("lo"), meta.get("hi")
+    left = "" if lo is None else f"{lo} {'<' if meta.get('lo_open', True) else '<='} "
+    right = "" if hi is None else f" <= {hi}"
+    return f"{left}x{right}" if (lo is not None or hi is not None) else "any value"
+
+
+@dataclass(frozen=True)
+class MushroomConfig:
+    """Material and contact parameters of a mushroom (paper Table I, eq. 1-3).
+
+    The stiffness values are the *simulation* values: the paper scales E from the measured
+    ~0.5 MPa down to tens of kPa so that a 1 ms physics step stays stable (section III-A);
+    ``measured_young_modulus_Pa`` keeps the measured value beside it. The yield stress is not
+    scaled (DESIGN.md section 3: the AB-test friction window pins it in absolute terms).
+    """
+
+    young_modulus_Pa: float = _field(3.0e4, "Young's modulus E of the root used in simulation (Pa)", 0.0, 1e9)
+    measured_young_modulus_Pa: float = _field(
+        5.0e5, "Young's modulus measured on real mushrooms before kinodynamic scaling (Pa)", 0.0, 1e10)
+    poisson_ratio: float = _field(0.3, "Poisson ratio nu; G = E / (2 (1 + nu))", 0.0, 0.5, lo_open=False)
+    yield_stress_Pa: float = _field(8.0e3, "Von Mises yield stress S_y of the root (eq. 3) (Pa)", 0.0, 1e9)
+    root_length_m: float = _field(
+        0.03, "length L of the elastic rod of eq. 1 (the stem from casing to cap) (m)", 0.0, 0.5)
+    bend_anisotropy: float = _field(
+        0.2, "factor on the bending stiffness, K_bend_adj = factor * K_bend (paper: 1/5)", 0.0, 10.0)
+    damping_ratio: float = _field(1.0, "damping of each root joint as a fraction of critical", 0.0, 10.0,
+                                  lo_open=False)
+    density_kg_m3: float = _field(
+        800.0, "density used for the mass when a mushroom gives none (kg/m^3)", 0.0, 5000.0)
+    cap_contact_stiffness_N_m: float = _field(3000.0, "cap contact stiffness c_k (N/m)", 0.0, 1e8)
+    cap_contact_damping_Ns_m: float = _field(30.0, "cap contact damping c_d (N s/m)", 0.0, 1e6)
+    cap_restitution: float = _field(0.0, "cap restitution c_r", 0.0, 1.0, lo_open=False)
+    cap_lateral_friction: float = _field(0.3, "cap lateral friction c_c (realistic: 0.3)", 0.0, 10.0,
+                                         lo_open=False)
+    cap_spinning_friction: float = _field(0.001, "cap spinning friction c_sc (m)", 0.0, 1.0,
+                                          lo_open=False)
+
+
+#: The per-mushroom material values a bed file may override (names as in MushroomConfig).
+MATERIAL_KEYS: tuple[str, ...] = tuple(f.name for f in fields(MushroomConfig))
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """The floating parallel-jaw gripper with the Franka hand's geometry."""
+
+    max_opening_m: float = _field(0.08, "distance between the fingers fully open (m)", 0.0, 0.5)
+    finger_length_m: float = _field(0.054, "finger length along the approach axis (m)", 0.0, 0.3)
+    finger_width_m: float = _field(0.02, "finger width across the closing direction (m)", 0.0, 0.1)
+    finger_thickness_m: float = _field(0.008, "finger thickness along the closing direction (m)", 0.0, 0.1)
+    finger_mass_kg: float = _field(0.015, "mass of each finger (kg)", 0.0, 5.0)
+    hand_mass_kg: float = _field(0.73, "mass of the hand (Franka hand: 0.73 kg) (kg)", 0.0, 50.0)
+    finger_friction: float = _field(1.0, "finger pad friction; PyBullet multiplies it with the cap's", 0.0,
+                                    10.0, lo_open=False)
+    finger_max_force_N: float = _field(
+        20.0, "force limit of each finger motor: head-room above f_safe (Franka: 70 N) (N)", 0.0, 500.0)
+    finger_speed_m_s: float = _field(0.05, "finger closing speed (m/s)", 0.0, 1.0)
+    flange_max_force_N: float = _field(2000.0, "force limit of the flange constraint (N)", 0.0, 1e6)
+    f_safe_N: float = _field(3.0, "safe total grip force on a cap; above it the cap bruises (N)", 0.0, 100.0)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """PyBullet settings (paper Table IV)."""
+
+    physics_dt_s: float = _field(0.001, "physics engine time step (s)", 0.0, 0.1)
+    control_dt_s: float = _field(0.01, "controller sampling time (s)", 0.0, 1.0)
+    solver_iterations: int = _field(10, "constraint solver iterations", 0, 1000)
+    friction_erp: float = _field(0.02, "error reduction parameter of friction constraints", 0.0, 1.0)
+    gravity_m_s2: float = _field(9.81, "magnitude of gravity, pointing along -z (m/s^2)", 0.0, 100.0,
+                                 lo_open=False)
+    casing_friction: float = _field(0.8, "lateral friction of the casing surface", 0.0, 10.0, lo_open=False)
+    stem_contact_gap_m: float = _field(
+        0.004, "height above the casing where the stem's collision shape starts, so that the root "
+               "joint, not a contact with the casing, carries the mushroom (m)", 0.0, 0.05,
+        lo_open=False)
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """Weights of the picking cost (paper eq. 4-7, Table II). A weight of 0 switches a term off."""
+
+    w_dist: float = _field(8.0, "omega_d: gripper-to-cap distance weight (eq. 5)", 0.0, 1e6, lo_open=False)
+    w_goal: float = _field(12.0, "omega_Mp: cap-to-goal distance weight (eq. 5)", 0.0, 1e6, lo_open=False)
+    w_force: float = _field(0.005, "omega_f: grip force weight (eq. 6)", 0.0, 1e6, lo_open=False)
+    w_stress: float = _field(1.0e-4, "omega_sigma: root stress reward weight (eq. 7)", 0.0, 1e6,
+                             lo_open=False)
+    goal_offset_m: float = _field(0.05, "the goal is the cap's start position raised by this (m)", 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class MppiConfig:
+    """MPPI planner settings (paper Table III)."""
+
+    samples: int = _field(60, "number of sampling environments K", 0, 100000)
+    horizon: int = _field(20, "planning horizon T (control steps)", 0, 10000)
+    sampling: str = _field("halton-spline", "noise sampling method", choices=("halton-spline", "gaussian"))
+    sigma_twist: float = _field(0.1, "noise std of each gripper twist component, diag(0.1) (m/s, rad/s)",
+                                0.0, 100.0)
+    sigma_grip: float = _field(0.05, "noise std of the grip command (the 0.05 of Table III)", 0.0, 100.0)
+    discount: float = _field(0.95, "rollout cost discount gamma (Table III's 0.95)", 0.0, 1.0)
+    max_linear_speed_m_s: float = _field(0.1, "gripper speed bound (gentle Panda picking) (m/s)", 0.0, 2.0)
+    max_angular_speed_rad_s: float = _field(1.0, "gripper angular speed bound (rad/s)", 0.0, 10.0)
+    time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
+
+
+_SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,
+                              "cost": CostConfig, "mppi": MppiConfig}
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; every section optional in a file."""
+
+    mushroom: MushroomConfig = field(default_factory=MushroomConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    mppi: MppiConfig = field(default_factory=MppiConfig)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None, where: str = "config") -> Config:
+        """Build a validated configuration; raise ConfigError (one line) on the first problem."""
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
+        sections = {}
+        for name, value in data.items():
+            if name not in _SECTIONS:
+                raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(_SECTIONS)})")
+            sections[name] = build_section(_SECTIONS[name], value, f"{where}: {name}")
+        return cls(**sections)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **sections: dict[str, Any]) -> Config:
+        """A copy with some fields changed, validated: ``cfg.replace(mushroom={"cap_lateral_friction": 1})``."""
+        data = self.to_dict()
+        for name, values in sections.items():
+            if name not in _SECTIONS:
+                raise ConfigError(f"config: unknown section '{name}' (allowed: {', '.join(_SECTIONS)})")
+            data[name].update(values)
+        return Config.from_dict(data)
+
+
+def build_section(cls: type, data: Any, where: str, base: Any = None) -> Any:
+    """Validate ``data`` (a mapping) against dataclass ``cls``; fields missing take ``base``'s values."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__} {data!r}")
+    hints = get_type_hints(cls)
+    known = {f.name: f for f in fields(cls)}
+    values = {} if base is None else dataclasses.asdict(base)
+    for key, value in data.items():
+        if key not in known:
+            raise ConfigError(f"{where}.{key}: unknown key (allowed: {', '.join(known)})")
+        values[key] = check_value(f"{where}.{key}", value, hints[key], known[key].metadata)
+    return cls(**values)
+
+
+def check_value(key: str, value: Any, typ: Any, meta: dict[str, Any]) -> Any:
+    """Coerce and range-check one value; raise ConfigError naming key, value and range."""
+    allowed = _range_text(meta)
+    if typ is str:
+        if not isinstance(value, str) or (meta.get("choices") and value not in meta["choices"]):
+            raise ConfigError(f"{key} = {value!r}: must be {allowed}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key} = {value!r}: must be a number, {allowed}")
+    if typ is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ConfigError(f"{key} = {value!r}: must be a whole number, {allowed}")
+        value = int(value)
+    else:
+        value = float(value)
+    if math.isnan(value) or math.isinf(value):
+        raise ConfigError(f"{key} = {value!r}: must be a finite number, {allowed}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value < lo or (meta.get("lo_open", True) and value == lo)):
+        raise ConfigError(f"{key} = {value!r}: out of range, must be {allowed}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key} = {value!r}: out of range, must be {allowed}")
+    return value
+
+
+def read_yaml(path: str | Path) -> Any:
+    """Read a YAML or JSON file (JSON is YAML); raise ConfigError with the file and line."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{path}:{at} not valid YAML/JSON ({problem})") from None
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a configuration file; ``None`` gives the defaults."""
+    if path is None:
+        return Config()
+    return Config.from_dict(read_yaml(path), where=str(path))
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+
+
+def describe() -> str:
+    """Every key with its default, range and meaning, for ``mushroom-harvest config show``."""
+    lines = []
+    for name, cls in _SECTIONS.items():
+        lines.append(f"{name}:")
+        for f in fields(cls):
+            lines.append(f"  {f.name}: {f.default!r:<12} # {f.metadata['doc']} [{_range_text(f.metadata)}]")
+    return "\n".join(lines)

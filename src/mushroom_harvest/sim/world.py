@@ -1,0 +1,159 @@
+"""The simulation framework: a bed of breakable mushrooms and a floating gripper in PyBullet.
+
+``BedSim`` builds a ``Scene`` into a ``World``, steps it at the physics rate while checking each
+attached mushroom's root stress (eq. 2-3) after every physics step, and saves/restores its whole
+state (the engine's state plus which mushrooms are attached and what the gripper was told).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet
+
+from ..config import Config
+from ..scene import Scene
+from .bullet import Body, Pose, World
+from .gripper import Gripper
+from .mushroom import CAP_LINK, SimMushroom
+
+CASING_RGBA = (0.36, 0.27, 0.2, 1.0)
+CASING_THICKNESS_M = 0.02
+
+
+@dataclass
+class SimState:
+    """A saved simulation: engine state id plus the Python-side flags the engine does not keep."""
+
+    bullet_id: int
+    time_s: float
+    attached: tuple[bool, ...]
+    detach_time_s: tuple[float | None, ...]
+    lock_q: tuple[np.ndarray, ...]
+    gripper: tuple[Pose, float, float] | None = None
+
+
+@dataclass
+class StepLog:
+    """What happened during one ``step_control``: the peak Von Mises stress of each mushroom
+    and the ids of mushrooms that came free."""
+
+    von_mises_Pa: np.ndarray
+    detached: list[int] = field(default_factory=list)
+
+
+class BedSim:
+    """A mushroom bed (and optionally a gripper) in one PyBullet client."""
+
+    def __init__(self, scene: Scene, cfg: Config | None = None, gui: bool = False) -> None:
+        self.cfg = cfg or Config()
+        self.scene = scene
+        self.world = World(self.cfg.sim, gui=gui)
+        self.casing = self._build_casing()
+        self.mushrooms: list[SimMushroom] = [
+            SimMushroom(self.world, spec, spec.material_config(self.cfg.mushroom), self.cfg.sim)
+            for spec in scene.mushrooms]
+        self.detach_time_s: list[float | None] = [None] * len(self.mushrooms)
+        self.gripper: Gripper | None = None
+        self._steps_per_control = max(1, round(self.cfg.sim.control_dt_s / self.cfg.sim.physics_dt_s))
+
+    def _build_casing(self) -> Body:
+        w, bed = self.world, self.scene.bed
+        half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
+        col = w.collision_shape(shapeType=pybullet.GEOM_BOX, halfExtents=half)
+        vis = w.visual_shape(shapeType=pybullet.GEOM_BOX, halfExtents=half, rgbaColor=CASING_RGBA)
+        body = w.multibody(baseMass=0.0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                           basePosition=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0])
+        body.dynamics(-1, lateralFriction=self.cfg.sim.casing_friction)
+        return body
+
+    # -- parts
+    def add_gripper(self, pose: Pose, opening_m: float | None = None) -> Gripper:
+        self.gripper = Gripper(self.world, self.cfg.gripper, pose, opening_m)
+        return self.gripper
+
+    def mushroom(self, mushroom_id: int) -> SimMushroom:
+        for m in self.mushrooms:
+            if m.spec.id == mushroom_id:
+                return m
+        raise KeyError(f"no mushroom with id {mushroom_id}")
+
+    @property
+    def time_s(self) -> float:
+        return self.world.time_s
+
+    @property
+    def steps_per_control(self) -> int:
+        return self._steps_per_control
+
+    # -- stepping
+    def step_physics(self) -> tuple[np.ndarray, list[int]]:
+        """One physics step, then the root check of every attached mushroom (eq. 3)."""
+        self.world.step()
+        stress = np.zeros(len(self.mushrooms))
+        freed = []
+        for i, m in enumerate(self.mushrooms):
+            if not m.attached:
+                continue
+            stress[i] = m.von_mises()
+            if stress[i] > m.material.yield_stress_Pa:
+                m.detach()
+                self.detach_time_s[i] = self.world.time_s
+                freed.append(m.spec.id)
+        return stress, freed
+
+    def step_control(self) -> StepLog:
+        """One control period (control_dt / physics_dt physics steps)."""
+        peak = np.zeros(len(self.mushrooms))
+        freed: list[int] = []
+        for _ in range(self._steps_per_control):
+            stress, new = self.step_physics()
+            np.maximum(peak, stress, out=peak)
+            freed.extend(new)
+        return StepLog(peak, freed)
+
+    def settle(self, seconds: float) -> None:
+        for _ in range(round(seconds / self.cfg.sim.physics_dt_s)):
+            self.step_physics()
+
+    # -- readings
+    def grip_forces(self, mushroom_id: int) -> np.ndarray:
+        """Normal force of each finger on the cap of ``mushroom_id`` (N)."""
+        if self.gripper is None:
+            return np.zeros(2)
+        return self.gripper.finger_forces(self.mushroom(mushroom_id).body, CAP_LINK)
+
+    # -- state
+    def save(self) -> SimState:
+        g = self.gripper
+        return SimState(
+            bullet_id=self.world.save_state(), time_s=self.world.time_s,
+            attached=tuple(m.attached for m in self.mushrooms), detach_time_s=tuple(self.detach_time_s),
+            lock_q=tuple(m.lock_q.copy() for m in self.mushrooms),
+            gripper=None if g is None else (g.target, g.grip_force_N, g.finger_target_m))
+
+    def restore(self, state: SimState) -> None:
+        """Bring back a saved state exactly, including attachment and the gripper's commands."""
+        self.world.restore_state(state.bullet_id)
+        self.world.time_s = state.time_s
+        for m, attached, lock_q in zip(self.mushrooms, state.attached, state.lock_q, strict=True):
+            if attached and not m.attached:
+                m.reattach()
+            elif not attached:
+                m.detach(lock_q)
+        self.detach_time_s = list(state.detach_time_s)
+        if self.gripper is not None and state.gripper is not None:
+            self.gripper.resync(*state.gripper)
+
+    def discard(self, state: SimState) -> None:
+        self.world.remove_state(state.bullet_id)
+
+    def close(self) -> None:
+        self.world.close()
+
+    def __enter__(self) -> BedSim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
