@@ -56,9 +56,15 @@ class MushroomConfig:
     ~0.5 MPa down to tens of kPa so that a 1 ms physics step stays stable (section III-A);
     ``measured_young_modulus_Pa`` keeps the measured value beside it. The yield stress is not
     scaled (DESIGN.md section 3: the AB-test friction window pins it in absolute terms).
+
+    Why E = 50 kPa and S_y = 8 kPa (README, "Parameters"): S_y sits in the middle of the window
+    ``0.3 f_safe < S_y A + m g < 1.0 f_safe`` (4-16 kPa for the default mushroom), ~1.8x from
+    either edge. E must keep every harvest-size mushroom standing, ``K_bend > m g h``: at 30 kPa
+    the tallest, heaviest generated mushrooms fall to 0.83 of the bound, at 50 kPa the worst is
+    1.4 (the default mushroom 2.9), while the tilt at a bending failure stays visible (~7 deg).
     """
 
-    young_modulus_Pa: float = _field(3.0e4, "Young's modulus E of the root used in simulation (Pa)", 0.0, 1e9)
+    young_modulus_Pa: float = _field(5.0e4, "Young's modulus E of the root used in simulation (Pa)", 0.0, 1e9)
     measured_young_modulus_Pa: float = _field(
         5.0e5, "Young's modulus measured on real mushrooms before kinodynamic scaling (Pa)", 0.0, 1e10)
     poisson_ratio: float = _field(0.3, "Poisson ratio nu; G = E / (2 (1 + nu))", 0.0, 0.5, lo_open=False)

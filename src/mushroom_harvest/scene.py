@@ -234,6 +234,16 @@ def single_mushroom_scene(**sizes: float) -> Scene:
 
 # ----------------------------------------------------------------------------- generator
 
+def _footprint_radius(cap_diameter: float, cap_height: float, tilt_rad: float) -> float:
+    """Bound on how far a tilted cap reaches in xy from its underside centre: the cap lies in a
+    cylinder of radius d/2 and height h along its axis, whose shadow reaches d/2 + h sin(tilt)."""
+    return cap_diameter / 2.0 + cap_height * math.sin(tilt_rad)
+
+
+def _footprint(spec: MushroomSpec) -> float:
+    return _footprint_radius(spec.cap_diameter, spec.cap_height, math.radians(spec.tilt_deg))
+
+
 @dataclass(frozen=True)
 class BedGenerator:
     """Realistic harvest-size beds. Sizes from DESIGN.md section 3: caps 35-55 mm, stems
@@ -243,6 +253,7 @@ class BedGenerator:
     cap_diameter_m: tuple[float, float] = (0.035, 0.055)
     cap_height_ratio: tuple[float, float] = (0.38, 0.48)     # cap height / cap diameter
     stem_diameter_ratio: tuple[float, float] = (0.30, 0.38)  # stem diameter / cap diameter
+    stem_diameter_m: tuple[float, float] = (0.010, 0.020)    # and clipped to this
     stem_height_m: tuple[float, float] = (0.025, 0.045)
     tilt_sigma_deg: float = 3.0
     max_tilt_deg: float = 8.0
@@ -270,7 +281,7 @@ class BedGenerator:
     def _sample(self, i: int, rng: np.random.Generator, placed: list[MushroomSpec]) -> MushroomSpec | None:
         cap_d = rng.uniform(*self.cap_diameter_m)
         cap_h = cap_d * rng.uniform(*self.cap_height_ratio)
-        stem_d = cap_d * rng.uniform(*self.stem_diameter_ratio)
+        stem_d = float(np.clip(cap_d * rng.uniform(*self.stem_diameter_ratio), *self.stem_diameter_m))
         stem_h = rng.uniform(*self.stem_height_m)
         tilt = math.radians(min(abs(rng.normal(0.0, self.tilt_sigma_deg)), self.max_tilt_deg))
         tilt_dir = rng.uniform(0, 2 * math.pi)
@@ -279,12 +290,12 @@ class BedGenerator:
             Rotation.from_rotvec([0.0, 0.0, yaw])
         axis = rot.apply([0.0, 0.0, 1.0])
         cap_xy_offset = axis[:2] * stem_h  # cap centre relative to the root, in xy
-        radius = cap_d / 2.0
+        radius = _footprint_radius(cap_d, cap_h, tilt)
         if placed and rng.random() < self.cluster_probability:
             other = placed[rng.integers(len(placed))]
             gap = rng.uniform(*self.touch_gap_m)
             phi = rng.uniform(0, 2 * math.pi)
-            centre = other.cap_base_centre[:2] + (other.cap_diameter / 2 + radius + gap) * \
+            centre = other.cap_base_centre[:2] + (_footprint(other) + radius + gap) * \
                 np.array([math.cos(phi), math.sin(phi)])
             min_gap = self.touch_gap_m[0]
         else:
@@ -298,7 +309,7 @@ class BedGenerator:
             return None
         for other in placed:
             dist = float(np.linalg.norm(other.cap_base_centre[:2] - centre))
-            if dist < other.cap_diameter / 2 + radius + min_gap:
+            if dist < _footprint(other) + radius + min_gap:
                 return None
         root = np.array([centre[0] - cap_xy_offset[0], centre[1] - cap_xy_offset[1], 0.0])
         return MushroomSpec(id=i, position=tuple(float(v) for v in root),

@@ -173,12 +173,14 @@ class SimMushroom:
         (at ``lock_q``, by default where they are now)."""
         self.root_constraint.set_max_force(0.0)
         self.lock_q = self.joint_positions() if lock_q is None else np.asarray(lock_q)
+        self.body.pd_control(ROOT_JOINTS, self.rest, self.kp, self.kd, [0.0] * 4)  # springs off
         self.body.position_control(ROOT_JOINTS, self.lock_q.tolist(), [50.0] * 4)
         self.attached = False
 
     def reattach(self) -> None:
         """Python-side re-sync after restoring a state in which this mushroom was attached."""
         self.root_constraint.set_max_force(1e4)
+        self.body.disable_motors(ROOT_JOINTS)  # release the lock motors
         self._apply_pd()
         self.attached = True
 

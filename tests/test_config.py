@@ -1,0 +1,69 @@
+"""Configuration: the paper's values as defaults, YAML round trip, one-line rejections."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mushroom_harvest.config import Config, ConfigError, load_config, save_config
+
+
+def test_defaults_are_the_papers_tables() -> None:
+    cfg = Config()
+    # Table II
+    assert (cfg.cost.w_dist, cfg.cost.w_goal, cfg.cost.w_force, cfg.cost.w_stress) == (8.0, 12.0, 0.005, 1e-4)
+    # Table III
+    assert (cfg.mppi.samples, cfg.mppi.horizon, cfg.mppi.sampling) == (60, 20, "halton-spline")
+    assert (cfg.mppi.sigma_twist, cfg.mppi.sigma_grip, cfg.mppi.discount) == (0.1, 0.05, 0.95)
+    # Table IV
+    assert (cfg.sim.control_dt_s, cfg.sim.physics_dt_s, cfg.sim.solver_iterations, cfg.sim.friction_erp) == \
+        (0.01, 0.001, 10, 0.02)
+    # the paper's safe grip force and the realistic cap friction of case B
+    assert cfg.gripper.f_safe_N == 3.0
+    assert cfg.mushroom.cap_lateral_friction == 0.3
+
+
+def test_yaml_round_trip(tmp_path: Path) -> None:
+    cfg = Config().replace(mushroom={"yield_stress_Pa": 9000.0}, mppi={"samples": 30})
+    path = tmp_path / "c.yaml"
+    save_config(cfg, path)
+    assert load_config(path) == cfg
+
+
+@pytest.mark.parametrize(("data", "must_name"), [
+    ({"mushroom": {"young_modulus_Pa": -1.0}}, ["mushroom.young_modulus_Pa", "-1.0", "0.0 < x"]),
+    ({"mushroom": {"young_modulus_Pa": 0}}, ["mushroom.young_modulus_Pa", "0", "0.0 < x"]),
+    ({"mushroom": {"yield_stress_Pa": math.nan}}, ["mushroom.yield_stress_Pa", "nan", "finite"]),
+    ({"sim": {"physics_dt_s": "fast"}}, ["sim.physics_dt_s", "'fast'", "number"]),
+    ({"mppi": {"samples": 2.5}}, ["mppi.samples", "2.5", "whole number"]),
+    ({"mppi": {"sampling": "sobol"}}, ["mppi.sampling", "sobol", "halton-spline"]),
+    ({"mushroom": {"poisson_ratio": 0.7}}, ["mushroom.poisson_ratio", "0.7", "0.5"]),
+    ({"mushroom": {"colour": 1}}, ["mushroom.colour", "unknown key"]),
+    ({"robot": {}}, ["robot", "unknown section"]),
+    ({"sim": {"gravity_m_s2": True}}, ["sim.gravity_m_s2", "True", "number"]),
+])
+def test_bad_values_are_rejected_with_one_line(data: dict, must_name: list[str]) -> None:
+    with pytest.raises(ConfigError) as info:
+        Config.from_dict(data)
+    message = str(info.value)
+    assert "\n" not in message
+    for part in must_name:
+        assert part in message, (part, message)
+
+
+def test_cli_reports_a_malformed_config_in_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"mushroom": {"yield_stress_Pa": -5}}))
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("mushroom: {yield_stress_Pa: [1,\n")
+    for path, needle in ((bad, "yield_stress_Pa"), (broken, "not valid YAML")):
+        out = subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", "config", "check", str(path)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2
+        lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in out.stderr, out.stderr

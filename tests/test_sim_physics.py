@@ -1,0 +1,145 @@
+"""The PyBullet simulation framework against the model's formulas (issue: foundation)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mushroom_harvest.config import Config
+from mushroom_harvest.mushroom.geometry import margin_height
+from mushroom_harvest.mushroom.model import (
+    RootSection,
+    pull_failure_force_N,
+    root_stiffness,
+    root_stress,
+    side_failure_force_N,
+)
+from mushroom_harvest.scene import default_mushroom, generate_bed, single_mushroom_scene
+from mushroom_harvest.sim.bullet import Pose
+from mushroom_harvest.sim.experiments import measure_stiffness, ramp_load
+from mushroom_harvest.sim.gripper import top_down
+from mushroom_harvest.sim.world import BedSim
+
+
+def test_a_generated_bed_left_alone_stays_put() -> None:
+    with BedSim(generate_bed(10, seed=7)) as sim:
+        apex0 = np.array([m.apex() for m in sim.mushrooms])
+        np.testing.assert_allclose(apex0, [m.spec.apex for m in sim.mushrooms], atol=1e-6)
+        sim.settle(2.0)
+        moved_mm = np.linalg.norm(np.array([m.apex() for m in sim.mushrooms]) - apex0, axis=1) * 1e3
+        assert all(m.attached for m in sim.mushrooms)
+        assert moved_mm.max() < 1.0, moved_mm
+
+
+@pytest.mark.parametrize("spec", [default_mushroom(),
+                                  default_mushroom(cap_diameter=0.052, cap_height=0.024, stem_diameter=0.018,
+                                                   stem_height=0.04)], ids=["45mm", "52mm"])
+def test_virtual_stiffness_experiments_match_eq1(spec) -> None:  # type: ignore[no-untyped-def]
+    cfg = Config()
+    want = root_stiffness(spec.stem_diameter, cfg.mushroom)
+    got = measure_stiffness(spec, cfg)
+    assert got["pull_N_m"] == pytest.approx(want.pull_N_m, rel=0.05)
+    assert got["bend_Nm_rad"] == pytest.approx(want.bend_Nm_rad, rel=0.05)  # anisotropy included
+    assert got["rot_Nm_rad"] == pytest.approx(want.rot_Nm_rad, rel=0.05)
+
+
+def _independent_von_mises(response_q: np.ndarray, spec, cfg: Config) -> np.ndarray:  # type: ignore[no-untyped-def]
+    k = root_stiffness(spec.stem_diameter, cfg.mushroom)
+    return root_stress(k.pull_N_m * response_q[:, 0], k.bend_Nm_rad * np.abs(response_q[:, 1]),
+                       k.rot_Nm_rad * response_q[:, 2], spec.stem_diameter)[3]
+
+
+def test_axial_pull_fails_at_sy_times_a_in_the_crossing_control_step() -> None:
+    cfg, spec = Config(), default_mushroom()
+    f_fail = pull_failure_force_N(spec.stem_diameter, cfg.mushroom)
+    r = ramp_load(spec, cfg, "axial", 1.3 * f_fail, duration_s=6.0)
+    assert r.detach_index is not None
+    assert r.load[r.detach_index] == pytest.approx(f_fail, rel=0.10)
+    # the stress computed here from the joint deflection alone crosses S_y in the same control step
+    vm = _independent_von_mises(np.c_[r.response, np.zeros((len(r.response), 2))], spec, cfg)
+    crossing = int(np.argmax(vm > cfg.mushroom.yield_stress_Pa))
+    assert vm[crossing] > cfg.mushroom.yield_stress_Pa
+    steps = round(cfg.sim.control_dt_s / cfg.sim.physics_dt_s)
+    assert crossing // steps == r.detach_index // steps
+    assert np.all(vm[:crossing] <= cfg.mushroom.yield_stress_Pa)
+
+
+@pytest.mark.parametrize("lever_m", [0.03, 0.045])
+def test_side_force_fails_at_sy_i_over_hc(lever_m: float) -> None:
+    cfg, spec = Config(), default_mushroom()
+    f_fail = side_failure_force_N(spec.stem_diameter, lever_m, cfg.mushroom)
+    r = ramp_load(spec, cfg, "side", 1.3 * f_fail, duration_s=6.0, lever_m=lever_m)
+    assert r.detach_index is not None
+    assert r.load[r.detach_index] == pytest.approx(f_fail, rel=0.10)
+    sec = RootSection(spec.stem_diameter)
+    k = root_stiffness(spec.stem_diameter, cfg.mushroom)
+    # the tilt at failure is M_fail / K_bend
+    assert r.response[r.detach_index] == pytest.approx(cfg.mushroom.yield_stress_Pa * sec.second_moment_m4 /
+                                                       sec.fibre_m / k.bend_Nm_rad, rel=0.10)
+
+
+def _gripped(friction: float, force_N: float) -> tuple[BedSim, Pose]:
+    cfg = Config().replace(mushroom={"cap_lateral_friction": friction})
+    sim = BedSim(single_mushroom_scene(), cfg)
+    spec = sim.mushrooms[0].spec
+    grasp = top_down(spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2.0)
+    g = sim.add_gripper(grasp)
+    g.close(force_N)
+    for _ in range(40):
+        sim.step_control()
+    return sim, grasp
+
+
+@pytest.mark.parametrize("force_N", [1.0, 3.0, 6.0])
+def test_gripper_squeezes_with_the_commanded_force(force_N: float) -> None:
+    sim, _ = _gripped(0.3, force_N)
+    with sim:
+        forces = np.array([sim.grip_forces(0).sum() for _ in range(10) if sim.step_control()])
+        assert forces.mean() == pytest.approx(force_N, rel=0.10)
+
+
+@pytest.mark.parametrize(("friction", "detaches"), [(0.3, False), (1.0, True)])
+def test_ab_window_pure_vertical_pull_at_safe_force(friction: float, detaches: bool) -> None:
+    """At f_safe total grip, a pure vertical pull slips off at cap friction 0.3 and uproots at 1.0."""
+    sim, grasp = _gripped(friction, Config().gripper.f_safe_N)
+    with sim:
+        m, g = sim.mushrooms[0], sim.gripper
+        assert g is not None
+        apex0 = m.apex()
+        for i in range(300):  # 3 s at 1 cm/s: 30 mm of travel
+            g.move_to(Pose(grasp.position + np.array([0.0, 0.0, 1e-4 * (i + 1)]), grasp.orientation))
+            sim.step_control()
+            if not m.attached:
+                break
+        assert (not m.attached) == detaches
+        if detaches:
+            assert m.apex()[2] - apex0[2] > 0.003  # it came up with the gripper
+        else:
+            assert g.pose().position[2] - grasp.position[2] > 0.02  # the hand went up ...
+            assert m.apex()[2] - apex0[2] < 0.002  # ... and the cap stayed
+
+
+def _trajectory(sim: BedSim, n: int) -> np.ndarray:
+    out = []
+    g = sim.gripper
+    assert g is not None
+    for _ in range(n):
+        target = g.target
+        g.move_to(Pose(target.position + np.array([0.0, 0.0, 2e-4]), target.orientation))
+        sim.step_control()
+        out.append(np.r_[next(m.apex() for m in sim.mushrooms), g.tcp()])
+    return np.array(out)
+
+
+def test_restored_state_reproduces_the_trajectory_through_a_detachment() -> None:
+    sim, _ = _gripped(1.0, 3.0)
+    with sim:
+        state = sim.save()
+        first = _trajectory(sim, 80)
+        detach_first = sim.detach_time_s[0]
+        assert detach_first is not None, "the pull should uproot the mushroom at friction 1.0"
+        sim.restore(state)
+        assert sim.mushrooms[0].attached
+        second = _trajectory(sim, 80)
+        assert np.abs(first - second).max() < 1e-6
+        assert sim.detach_time_s[0] == pytest.approx(detach_first)
