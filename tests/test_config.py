@@ -15,8 +15,9 @@ from mushroom_harvest.config import Config, ConfigError, load_config, save_confi
 
 def test_defaults_are_the_papers_tables() -> None:
     cfg = Config()
-    # Table II
-    assert (cfg.cost.w_dist, cfg.cost.w_goal, cfg.cost.w_force, cfg.cost.w_stress) == (8.0, 12.0, 0.005, 1e-4)
+    # Table II (its force weight 0.005 read per millinewton, see CostConfig.w_force)
+    assert (cfg.cost.w_dist, cfg.cost.w_goal, cfg.cost.w_stress) == (8.0, 12.0, 1e-4)
+    assert cfg.cost.w_force == 0.005 * 1000
     # Table III
     assert (cfg.mppi.samples, cfg.mppi.horizon, cfg.mppi.sampling) == (60, 20, "halton-spline")
     assert (cfg.mppi.sigma_twist, cfg.mppi.sigma_grip, cfg.mppi.discount) == (0.1, 0.05, 0.95)

@@ -107,8 +107,7 @@ def test_ab_window_pure_vertical_pull_at_safe_force(friction: float, detaches: b
         assert g is not None
         apex0 = m.apex()
         for i in range(300):  # 3 s at 1 cm/s: 30 mm of travel
-            g.move_to(Pose(grasp.position + np.array([0.0, 0.0, 1e-4 * (i + 1)]), grasp.orientation))
-            sim.step_control()
+            sim.step_control(Pose(grasp.position + np.array([0.0, 0.0, 1e-4 * (i + 1)]), grasp.orientation))
             if not m.attached:
                 break
         assert (not m.attached) == detaches
@@ -125,8 +124,7 @@ def _trajectory(sim: BedSim, n: int) -> np.ndarray:
     assert g is not None
     for _ in range(n):
         target = g.target
-        g.move_to(Pose(target.position + np.array([0.0, 0.0, 2e-4]), target.orientation))
-        sim.step_control()
+        sim.step_control(Pose(target.position + np.array([0.0, 0.0, 2e-4]), target.orientation))
         out.append(np.r_[next(m.apex() for m in sim.mushrooms), g.tcp()])
     return np.array(out)
 

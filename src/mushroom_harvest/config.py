@@ -132,10 +132,14 @@ class CostConfig:
 
     w_dist: float = _field(8.0, "omega_d: gripper-to-cap distance weight (eq. 5)", 0.0, 1e6, lo_open=False)
     w_goal: float = _field(12.0, "omega_Mp: cap-to-goal distance weight (eq. 5)", 0.0, 1e6, lo_open=False)
-    w_force: float = _field(0.005, "omega_f: grip force weight (eq. 6)", 0.0, 1e6, lo_open=False)
+    w_force: float = _field(
+        5.0, "omega_f: weight per newton of total grip force while it is above f_safe (eq. 6 as the "
+             "text reads it); Table II's 0.005, which we read per millinewton", 0.0, 1e6, lo_open=False)
     w_stress: float = _field(1.0e-4, "omega_sigma: root stress reward weight (eq. 7)", 0.0, 1e6,
                              lo_open=False)
     goal_offset_m: float = _field(0.05, "the goal is the cap's start position raised by this (m)", 0.0, 1.0)
+    goal_tolerance_m: float = _field(0.005, "the plan ends when the freed cap is this close to the goal (m)",
+                                     0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -149,9 +153,26 @@ class MppiConfig:
                                 0.0, 100.0)
     sigma_grip: float = _field(0.05, "noise std of the grip command (the 0.05 of Table III)", 0.0, 100.0)
     discount: float = _field(0.95, "rollout cost discount gamma (Table III's 0.95)", 0.0, 1.0)
+    knot_scale: int = _field(2, "control steps per spline knot of the halton-spline noise "
+                                "(knots = horizon // knot_scale)", 0, 1000)
+    spline_degree: int = _field(3, "B-spline degree of the halton-spline noise (1: mppi_torch's "
+                                   "piecewise-linear)", 0, 5, lo_open=False)
+    halton_blocks: int = _field(16, "blocks of K Halton samples generated once and cycled, one per update",
+                                0, 10000)
+    ess_min_fraction: float = _field(0.1, "lower bound of the effective sample size, as a fraction of K",
+                                     0.0, 1.0)
+    ess_max_fraction: float = _field(0.5, "upper bound of the effective sample size, as a fraction of K",
+                                     0.0, 1.0)
+    initial_beta: float = _field(1.0, "temperature before the first adaptation (cost units)", 0.0, 1e12)
     max_linear_speed_m_s: float = _field(0.1, "gripper speed bound (gentle Panda picking) (m/s)", 0.0, 2.0)
     max_angular_speed_rad_s: float = _field(1.0, "gripper angular speed bound (rad/s)", 0.0, 10.0)
+    max_linear_accel_m_s2: float = _field(1.0, "gripper linear acceleration bound (m/s^2)", 0.0, 100.0)
+    max_angular_accel_rad_s2: float = _field(10.0, "gripper angular acceleration bound (rad/s^2)", 0.0, 1000.0)
+    initial_grip_N: float = _field(2.0, "total grip force the master starts closed with (N)", 0.0, 100.0)
+    max_grip_N: float = _field(6.0, "upper bound of the planner's grip command: head-room above f_safe (N)",
+                               0.0, 100.0)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
+    workers: int = _field(0, "rollout worker processes; 0 = one per CPU core", -1, 256)
 
 
 _SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,

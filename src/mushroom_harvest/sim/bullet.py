@@ -183,6 +183,10 @@ class Body:
         self.p.resetJointState(self.uid, joint, position, velocity)
 
     def dynamics(self, link: int, **kwargs: object) -> None:
+        """changeDynamics. PyBullet applies the rest of a call to the base once it has seen
+        ``linearDamping`` or ``angularDamping`` (body-wide values), so those are refused on links."""
+        if link >= 0 and ("linearDamping" in kwargs or "angularDamping" in kwargs):
+            raise ValueError("linearDamping/angularDamping are per body: set them on link -1 in a call of their own")
         self.p.changeDynamics(self.uid, link, **kwargs)
 
     def disable_motors(self, joints: Sequence[int]) -> None:

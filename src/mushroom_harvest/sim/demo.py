@@ -98,9 +98,7 @@ def run_scripted_demo(config_path: str | None, scene_path: str | None, target: i
     def phase_steps(name: str, seconds: float, motion) -> None:  # type: ignore[no-untyped-def]
         n = round(seconds / dt)
         for k in range(n):
-            if motion is not None:
-                gripper.move_to(motion((k + 1) / n))
-            step = sim.step_control()
+            step = sim.step_control(None if motion is None else motion((k + 1) / n))
             log.t_s.append(sim.time_s)
             log.phase.append(name)
             log.von_mises_Pa.append(float(step.von_mises_Pa[scene.mushrooms.index(spec)]))

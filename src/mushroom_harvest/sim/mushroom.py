@@ -37,9 +37,9 @@ ROOT_JOINTS = (0, 1, 2, 3)  # prismatic z, revolute x, revolute y, revolute z
 STEM_LINK = 3               # the stem (cylinder)
 CAP_LINK = 4                # the cap (convex dome), fixed to the stem
 _LINK_MASS_KG = 1e-4        # intermediate chain links (no shapes)
-_LINK_INERTIA = 1e-8
+_LINK_INERTIA = 1e-7        # smaller makes the chain ring at a side load (seen at 1e-8)
 _ROOT_MASS_KG = 1e-3
-_ROOT_INERTIA = 1e-8
+_ROOT_INERTIA = 1e-6
 CAP_RGBA = (0.93, 0.88, 0.78, 1.0)
 STEM_RGBA = (0.97, 0.95, 0.9, 1.0)
 
@@ -116,17 +116,17 @@ class SimMushroom:
         # PyBullet derives inertia from collision shapes (or a default without one); set it.
         body.dynamics(-1, mass=_ROOT_MASS_KG, localInertiaDiagonal=[_ROOT_INERTIA] * 3)
         for link in range(3):
-            body.dynamics(link, mass=_LINK_MASS_KG, localInertiaDiagonal=[_LINK_INERTIA] * 3,
-                          linearDamping=0.0, angularDamping=0.0)
+            body.dynamics(link, mass=_LINK_MASS_KG, localInertiaDiagonal=[_LINK_INERTIA] * 3)
         m = self.material
         body.dynamics(STEM_LINK, mass=self.stem_props.mass_kg,
                       localInertiaDiagonal=self.stem_props.inertia_kg_m2.tolist(),
-                      lateralFriction=m.cap_lateral_friction, linearDamping=0.0, angularDamping=0.0)
+                      lateralFriction=m.cap_lateral_friction)
         body.dynamics(CAP_LINK, mass=self.cap_props.mass_kg, localInertiaDiagonal=self.cap_props.inertia_kg_m2.tolist(),
                       lateralFriction=m.cap_lateral_friction, spinningFriction=m.cap_spinning_friction,
                       rollingFriction=0.0, restitution=m.cap_restitution,
-                      contactStiffness=m.cap_contact_stiffness_N_m, contactDamping=m.cap_contact_damping_Ns_m,
-                      linearDamping=0.0, angularDamping=0.0)
+                      contactStiffness=m.cap_contact_stiffness_N_m, contactDamping=m.cap_contact_damping_Ns_m)
+        # Damping is per body in PyBullet, and passing it resets the call's link index to the base
+        # (so it must never share a call with per-link values).
         body.dynamics(-1, linearDamping=0.0, angularDamping=0.0)
         return body
 

@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet
+from scipy.spatial.transform import Rotation, Slerp
 
 from ..config import Config
+from ..mushroom.model import root_stress
 from ..scene import Scene
 from .bullet import Body, Pose, World
 from .gripper import Gripper
@@ -20,6 +22,19 @@ from .mushroom import CAP_LINK, SimMushroom
 
 CASING_RGBA = (0.36, 0.27, 0.2, 1.0)
 CASING_THICKNESS_M = 0.02
+
+
+@dataclass(frozen=True)
+class FailureRecord:
+    """The root's state at the physics step it failed (eq. 3)."""
+
+    time_s: float
+    axial_Pa: float      # N / A
+    bending_Pa: float    # |M_b| c / I
+    torsion_Pa: float    # sqrt(3) |T| c / J
+    von_mises_Pa: float
+    tilt_deg: float      # stem axis against its rest axis
+    apex_rise_m: float   # rise of the cap apex above its bed pose
 
 
 @dataclass
@@ -31,6 +46,7 @@ class SimState:
     attached: tuple[bool, ...]
     detach_time_s: tuple[float | None, ...]
     lock_q: tuple[np.ndarray, ...]
+    failures: tuple[FailureRecord | None, ...] = ()
     gripper: tuple[Pose, float, float] | None = None
 
 
@@ -55,6 +71,7 @@ class BedSim:
             SimMushroom(self.world, spec, spec.material_config(self.cfg.mushroom), self.cfg.sim)
             for spec in scene.mushrooms]
         self.detach_time_s: list[float | None] = [None] * len(self.mushrooms)
+        self.failures: list[FailureRecord | None] = [None] * len(self.mushrooms)
         self.gripper: Gripper | None = None
         self._steps_per_control = max(1, round(self.cfg.sim.control_dt_s / self.cfg.sim.physics_dt_s))
 
@@ -96,18 +113,36 @@ class BedSim:
         for i, m in enumerate(self.mushrooms):
             if not m.attached:
                 continue
-            stress[i] = m.von_mises()
-            if stress[i] > m.material.yield_stress_Pa:
+            w = m.root_wrench()
+            axial, bending, torsion, vm = root_stress(w.axial_N, w.bending_Nm, w.torque_Nm, m.spec.stem_diameter)
+            stress[i] = vm
+            if vm > m.material.yield_stress_Pa:
+                self.failures[i] = FailureRecord(self.world.time_s, float(axial), float(bending), float(torsion),
+                                                 float(vm), m.tilt_deg(), float(m.apex()[2] - m.spec.apex[2]))
                 m.detach()
                 self.detach_time_s[i] = self.world.time_s
                 freed.append(m.spec.id)
         return stress, freed
 
-    def step_control(self) -> StepLog:
-        """One control period (control_dt / physics_dt physics steps)."""
+    def step_control(self, gripper_target: Pose | None = None) -> StepLog:
+        """One control period (control_dt / physics_dt physics steps). A ``gripper_target`` is
+        reached at the period's end along a straight line (slerp for the orientation), moved every
+        physics step: stepping the flange target once per control period would jerk the hand
+        with accelerations of hundreds of m/s^2 and shake a held cap out of the grip."""
         peak = np.zeros(len(self.mushrooms))
         freed: list[int] = []
-        for _ in range(self._steps_per_control):
+        path = None
+        if gripper_target is not None:
+            if self.gripper is None:
+                raise ValueError("a gripper target needs a gripper")
+            start = self.gripper.target
+            ends = Rotation.from_quat([start.orientation, gripper_target.orientation])
+            path = (start.position, gripper_target.position, Slerp([0.0, 1.0], ends))
+        n = self._steps_per_control
+        for k in range(n):
+            if path is not None and self.gripper is not None:
+                s = (k + 1) / n
+                self.gripper.move_to(Pose(path[0] + s * (path[1] - path[0]), path[2](s).as_quat()))
             stress, new = self.step_physics()
             np.maximum(peak, stress, out=peak)
             freed.extend(new)
@@ -126,16 +161,27 @@ class BedSim:
 
     # -- state
     def save(self) -> SimState:
+        """Save the whole state in memory (the engine's, ~1 ms, and the Python-side flags)."""
+        return self.flags(self.world.save_state())
+
+    def flags(self, bullet_id: int = -1) -> SimState:
+        """The Python-side part of the state, which the engine does not keep: which mushrooms
+        are attached (and where their chains are locked), the gripper's commands, the clock."""
         g = self.gripper
         return SimState(
-            bullet_id=self.world.save_state(), time_s=self.world.time_s,
+            bullet_id=bullet_id, time_s=self.world.time_s,
             attached=tuple(m.attached for m in self.mushrooms), detach_time_s=tuple(self.detach_time_s),
-            lock_q=tuple(m.lock_q.copy() for m in self.mushrooms),
+            lock_q=tuple(m.lock_q.copy() for m in self.mushrooms), failures=tuple(self.failures),
             gripper=None if g is None else (g.target, g.grip_force_N, g.finger_target_m))
 
     def restore(self, state: SimState) -> None:
         """Bring back a saved state exactly, including attachment and the gripper's commands."""
         self.world.restore_state(state.bullet_id)
+        self.apply_flags(state)
+
+    def apply_flags(self, state: SimState) -> None:
+        """Re-sync the Python-side flags (and the engine settings they imply) to ``state``;
+        used after an engine restore, in memory or from a file."""
         self.world.time_s = state.time_s
         for m, attached, lock_q in zip(self.mushrooms, state.attached, state.lock_q, strict=True):
             if attached and not m.attached:
@@ -143,6 +189,7 @@ class BedSim:
             elif not attached:
                 m.detach(lock_q)
         self.detach_time_s = list(state.detach_time_s)
+        self.failures = list(state.failures) if state.failures else [None] * len(self.mushrooms)
         if self.gripper is not None and state.gripper is not None:
             self.gripper.resync(*state.gripper)
 
