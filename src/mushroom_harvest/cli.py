@@ -124,6 +124,11 @@ def demo_cmd(out: str) -> None:
     click.echo(f"wrote {out}/sim.mp4 and {out}/sim.png")
 
 
+from .sysid.commands import sysid_cmd  # noqa: E402
+
+cli.add_command(sysid_cmd)
+
+
 def main() -> None:
     """Entry point: one clear line and exit code 2 for any malformed input."""
     try:
