@@ -68,3 +68,11 @@ def test_cli_reports_a_malformed_config_in_one_line(tmp_path: Path) -> None:
         assert out.returncode == 2
         lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and needle in lines[0] and "Traceback" not in out.stderr, out.stderr
+
+
+def test_exponent_floats_without_a_sign_are_numbers(tmp_path: Path) -> None:
+    """YAML 1.1 would read 5e4 as a string; users write it that way."""
+    path = tmp_path / "c.yaml"
+    path.write_text("mushroom: {young_modulus_Pa: 5e4, yield_stress_Pa: 8.0e3}\n")
+    cfg = load_config(path)
+    assert cfg.mushroom.young_modulus_Pa == 5e4 and cfg.mushroom.yield_stress_Pa == 8e3

@@ -108,11 +108,9 @@ def test_ab_window_pure_vertical_pull_at_safe_force(friction: float, detaches: b
         apex0 = m.apex()
         for i in range(300):  # 3 s at 1 cm/s: 30 mm of travel
             sim.step_control(Pose(grasp.position + np.array([0.0, 0.0, 1e-4 * (i + 1)]), grasp.orientation))
-            if not m.attached:
-                break
         assert (not m.attached) == detaches
         if detaches:
-            assert m.apex()[2] - apex0[2] > 0.003  # it came up with the gripper
+            assert m.apex()[2] - apex0[2] > 0.025  # it came up with the gripper
         else:
             assert g.pose().position[2] - grasp.position[2] > 0.02  # the hand went up ...
             assert m.apex()[2] - apex0[2] < 0.002  # ... and the cap stayed

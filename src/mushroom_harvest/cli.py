@@ -124,9 +124,12 @@ def demo_cmd(out: str) -> None:
     click.echo(f"wrote {out}/sim.mp4 and {out}/sim.png")
 
 
+from .planning.commands import abtest_cmd, plan_cmd  # noqa: E402
 from .sysid.commands import sysid_cmd  # noqa: E402
 
 cli.add_command(sysid_cmd)
+cli.add_command(plan_cmd)
+cli.add_command(abtest_cmd)
 
 
 def main() -> None:

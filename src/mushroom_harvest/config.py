@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -57,20 +58,24 @@ class MushroomConfig:
     ``measured_young_modulus_Pa`` keeps the measured value beside it. The yield stress is not
     scaled (DESIGN.md section 3: the AB-test friction window pins it in absolute terms).
 
-    Why E = 50 kPa and S_y = 8 kPa (README, "Parameters"): S_y sits in the middle of the window
-    ``0.3 f_safe < S_y A + m g < 1.0 f_safe`` (4-16 kPa for the default mushroom), ~1.8x from
-    either edge. E must keep every harvest-size mushroom standing, ``K_bend > m g h``: at 30 kPa
-    the tallest, heaviest generated mushrooms fall to 0.83 of the bound, at 50 kPa the worst is
-    1.4 (the default mushroom 2.9), while the tilt at a bending failure stays visible (~7 deg).
+    Why S_y = 8 kPa, L = 15 mm and E = 100 kPa (README, "Parameters and why"): S_y sits in the
+    middle of the window ``0.3 f_safe < S_y A + m g < 1.0 f_safe`` (4-16 kPa for the default
+    mushroom), ~1.8x from either edge. L sets how much the root is strained per millimetre the
+    cap travels in a pull against a bend: bending over pulling is ``a 4 L^2 / ((1 + nu) h d)``
+    (a the anisotropy, h the grip height, d the stem): 1.1 at L = 30 mm, where a planner gains as
+    much from a bend as from a pull even when the grip could pull, 0.28 at 15 mm. E L sets the
+    bending stiffness, which must keep every harvest-size mushroom standing, ``K_bend > m g h``:
+    E L = 1500 N/m gives a worst generated mushroom at 1.4x the bound (the default at 2.9x) and a
+    visible tilt at a bending failure (~7 deg); at E L = 900 N/m some mushrooms topple.
     """
 
-    young_modulus_Pa: float = _field(5.0e4, "Young's modulus E of the root used in simulation (Pa)", 0.0, 1e9)
+    young_modulus_Pa: float = _field(1.0e5, "Young's modulus E of the root used in simulation (Pa)", 0.0, 1e9)
     measured_young_modulus_Pa: float = _field(
         5.0e5, "Young's modulus measured on real mushrooms before kinodynamic scaling (Pa)", 0.0, 1e10)
     poisson_ratio: float = _field(0.3, "Poisson ratio nu; G = E / (2 (1 + nu))", 0.0, 0.5, lo_open=False)
     yield_stress_Pa: float = _field(8.0e3, "Von Mises yield stress S_y of the root (eq. 3) (Pa)", 0.0, 1e9)
     root_length_m: float = _field(
-        0.03, "length L of the elastic rod of eq. 1 (the stem from casing to cap) (m)", 0.0, 0.5)
+        0.015, "length L of the elastic rod of eq. 1: the root zone at the stem's base (m)", 0.0, 0.5)
     bend_anisotropy: float = _field(
         0.2, "factor on the bending stiffness, K_bend_adj = factor * K_bend (paper: 1/5)", 0.0, 10.0)
     damping_ratio: float = _field(1.0, "damping of each root joint as a fraction of critical", 0.0, 10.0,
@@ -257,6 +262,21 @@ def check_value(key: str, value: Any, typ: Any, meta: dict[str, Any]) -> Any:
     return value
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 reads ``1.0e5`` or ``3e4`` (no exponent sign) as strings; read them as floats,
+    as YAML 1.2 and every user does."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                  |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                  |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                  |[-+]?\.(?:inf|Inf|INF)
+                  |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
 def read_yaml(path: str | Path) -> Any:
     """Read a YAML or JSON file (JSON is YAML); raise ConfigError with the file and line."""
     path = Path(path)
@@ -265,7 +285,7 @@ def read_yaml(path: str | Path) -> Any:
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass: no arbitrary objects
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" line {mark.line + 1}" if mark is not None else ""

@@ -46,3 +46,79 @@ def plot_demo(result: DemoResult, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_plan(result, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    """plan.png: the cost terms, Von Mises stress against S_y, grip force against f_safe, tilt
+    and lift over the master's time."""
+    from ..planning.uproot import Q
+
+    q = result.log.array()
+    t = np.asarray(result.log.t_s)
+    fig, axes = plt.subplots(4, 1, figsize=(7.5, 9), sharex=True)
+    terms = result.terms
+    axes[0].plot(t, terms.dist, label="C_dist (eq. 5)")
+    axes[0].plot(t, terms.force, label="C_force (eq. 6)")
+    axes[0].plot(t, terms.stress, label="C_stress (eq. 7)")
+    axes[0].plot(t, terms.total, "k", lw=1.2, label="C_pick (eq. 4)")
+    axes[0].set_ylabel("cost per step")
+    axes[1].plot(t, q[:, Q["von_mises_Pa"]] / 1e3, label="Von Mises")
+    axes[1].plot(t, q[:, Q["axial_Pa"]] / 1e3, lw=0.8, label="axial N/A")
+    axes[1].plot(t, q[:, Q["bending_Pa"]] / 1e3, lw=0.8, label="bending M c/I")
+    axes[1].axhline(result.yield_stress_Pa / 1e3, color="r", ls="--", label="S_y")
+    axes[1].set_ylabel("root stress (kPa)")
+    axes[2].plot(t, q[:, Q["grip_N"]], label="measured total grip")
+    if result.log.actions:
+        grip_cmd = np.asarray(result.log.actions)[:, 6] * result.f_safe_N
+        axes[2].plot(t[1:], grip_cmd, lw=0.8, ls=":", label="commanded")
+    axes[2].axhline(result.f_safe_N, color="r", ls="--", label="f_safe")
+    axes[2].set_ylabel("force (N)")
+    axes[3].plot(t, q[:, Q["tilt_deg"]], label="tilt (deg)")
+    axes[3].plot(t, (q[:, Q["apex_z"]] - q[0, Q["apex_z"]]) * 1e3, label="apex lift (mm)")
+    axes[3].set_xlabel("master time (s)")
+    if result.detach_time_s is not None:
+        for ax in axes:
+            ax.axvline(result.detach_time_s, color="k", ls=":", lw=1)
+    for ax in axes:
+        ax.legend(fontsize=7, loc="best")
+        ax.grid(alpha=0.3)
+    motion = result.motion or "no detachment"
+    fig.suptitle(f"MPPI uprooting plan: cap friction {result.friction}, seed {result.seed}, {motion}")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_abtest(case_a, case_b, path: Path) -> Path:  # type: ignore[no-untyped-def]
+    """A Fig. 7-like figure: key frames of case A (top) and case B (bottom): the start, half way
+    to detachment, detachment, and the end of the plan."""
+    rows = [("A: cap friction 1.0", case_a), ("B: cap friction 0.3", case_b)]
+    ncol = 4
+    fig, axes = plt.subplots(2, ncol, figsize=(3.2 * ncol, 5.4))
+    for r, (title, res) in enumerate(rows):
+        frames, times = res.log.frames, np.asarray(res.log.frame_t_s)
+        if not frames:
+            for ax in axes[r]:
+                ax.axis("off")
+            continue
+        t_det = res.detach_time_s if res.detach_time_s is not None else times[-1] / 2
+        wanted = [0.0, t_det / 2, t_det, times[-1]]
+        for c, t in enumerate(wanted):
+            k = int(np.argmin(np.abs(times - t)))
+            axes[r, c].imshow(frames[k])
+            axes[r, c].set_title(f"t = {times[k]:.2f} s" + (" (detach)" if c == 2 and res.detached else ""),
+                                 fontsize=9)
+            axes[r, c].axis("off")
+        stress = res.stress_at_detach or {}
+        label = (f"{title}\n{res.motion or 'not detached'}\ntilt {(res.tilt_at_detach_deg or 0):.1f} deg\n"
+                 f"grip {res.peak_grip_force_N:.2f} N\naxial {stress.get('axial_Pa', 0) / 1e3:.1f} kPa\n"
+                 f"bend {stress.get('bending_Pa', 0) / 1e3:.1f} kPa")
+        axes[r, 0].text(-0.05, 0.5, label, transform=axes[r, 0].transAxes, ha="right", va="center", fontsize=9)
+    fig.suptitle("MPPI uprooting, AB test (paper Fig. 7): the same planner, start and costs; only the friction differs")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -14,6 +14,7 @@ import numpy as np
 import pybullet
 import pybullet_utils.bullet_client as bc
 
+from .._native import quiet_native_output
 from ..config import SimConfig
 
 
@@ -37,13 +38,14 @@ class World:
 
     def __init__(self, cfg: SimConfig, gui: bool = False) -> None:
         self.cfg = cfg
-        self.p = bc.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        with quiet_native_output():
+            self.p = bc.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+            # The explicit PD law (tau = kp (q* - q) + kd (qd* - qd)) runs inside the engine.
+            self._pd_plugin = self.p.loadPlugin("pdControlPlugin")
         self.p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.physics_dt_s, numSolverIterations=cfg.solver_iterations,
             frictionERP=cfg.friction_erp, deterministicOverlappingPairs=1, numSubSteps=0)
         self.p.setGravity(0.0, 0.0, -cfg.gravity_m_s2)
-        # The explicit PD law (tau = kp (q* - q) + kd (qd* - qd)) runs inside the engine.
-        self._pd_plugin = self.p.loadPlugin("pdControlPlugin")
         self.time_s = 0.0
 
     # -- stepping and state

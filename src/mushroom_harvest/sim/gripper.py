@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from ..config import GripperConfig
 from .bullet import Body, Pose, World
+from .transforms import z_axis
 
 TCP_OFFSET_M = 0.1034        # flange to the middle of the finger pads (Franka Panda)
 FINGER_JOINT_Z_M = 0.0584    # flange to the finger joints (Franka hand)
@@ -41,7 +42,7 @@ def top_down(position_tcp: np.ndarray, yaw_rad: float = 0.0) -> Pose:
 
 
 def tcp_of(flange: Pose) -> np.ndarray:
-    return flange.position + Rotation.from_quat(flange.orientation).apply([0.0, 0.0, TCP_OFFSET_M])
+    return flange.position + TCP_OFFSET_M * z_axis(flange.orientation)
 
 
 class Gripper:

@@ -29,9 +29,10 @@ from scipy.spatial.transform import Rotation
 
 from ..config import MushroomConfig, SimConfig
 from ..mushroom.geometry import cap_points
-from ..mushroom.model import RootSection, RootStiffness, root_stiffness, root_stress
+from ..mushroom.model import RootSection, RootStiffness, root_stiffness
 from ..scene import MushroomSpec
 from .bullet import Body, Constraint, Pose, World
+from .transforms import angle_deg, z_axis
 
 ROOT_JOINTS = (0, 1, 2, 3)  # prismatic z, revolute x, revolute y, revolute z
 STEM_LINK = 3               # the stem (cylinder)
@@ -82,17 +83,21 @@ class SimMushroom:
             max_force_N=1e4)
         self.attached = True
         self.lock_q = np.zeros(len(ROOT_JOINTS))
+        self._rest_axis = spec.axis
 
     # -- construction
     def _build(self, sim_cfg: SimConfig) -> Body:
         s, w = self.spec, self.world
         gap = min(sim_cfg.stem_contact_gap_m, 0.5 * s.stem_height)
         stem_len = s.stem_height - gap
-        pts = cap_points(s.cap_diameter, s.cap_height, z0=s.stem_height)
+        # A coarse hull for contacts (the finger-cap contact dominates the step: 4 x 16 points
+        # cost ~55 us a step against ~85 us at 6 x 24), a fine one for the pictures.
+        pts = cap_points(s.cap_diameter, s.cap_height, z0=s.stem_height, rings=4, segments=16)
+        fine = cap_points(s.cap_diameter, s.cap_height, z0=s.stem_height)
         col_stem = w.collision_shape(shapeType=pybullet.GEOM_CYLINDER, radius=s.stem_diameter / 2.0,
                                      height=stem_len, collisionFramePosition=[0, 0, gap + stem_len / 2.0])
         col_cap = w.collision_shape(shapeType=pybullet.GEOM_MESH, vertices=pts.tolist())
-        verts, idx = _hull_mesh(pts)
+        verts, idx = _hull_mesh(fine)
         vis_stem = w.visual_shape(shapeType=pybullet.GEOM_CYLINDER, radius=s.stem_diameter / 2.0,
                                   length=s.stem_height, rgbaColor=STEM_RGBA,
                                   visualFramePosition=[0, 0, s.stem_height / 2.0])
@@ -161,9 +166,16 @@ class SimMushroom:
         spring = self.kp * (q - self.rest)
         return RootWrench(float(spring[0]), float(math.hypot(spring[1], spring[2])), float(spring[3]))
 
-    def von_mises(self, q: np.ndarray | None = None) -> float:
-        w = self.root_wrench(q)
-        return float(root_stress(w.axial_N, w.bending_Nm, w.torque_Nm, self.spec.stem_diameter)[3])
+    def von_mises(self) -> float:
+        """Eq. 2 on the elastic wrench, in scalar arithmetic: this runs after every physics step
+        for every attached mushroom (``root_stress`` is the vectorised reference; tested equal)."""
+        states = self.body.p.getJointStates(self.body.uid, ROOT_JOINTS)
+        kp, rest, sec = self.kp, self.rest, self.section
+        axial = kp[0] * (states[0][0] - rest[0]) / sec.area_m2
+        bend = math.hypot(kp[1] * (states[1][0] - rest[1]), kp[2] * (states[2][0] - rest[2]))
+        sigma_x = max(axial + bend * sec.fibre_m / sec.second_moment_m4, 0.0)
+        tau = abs(kp[3] * (states[3][0] - rest[3])) * sec.fibre_m / sec.polar_moment_m4
+        return math.sqrt(sigma_x * sigma_x + 3.0 * tau * tau)
 
     def joint_positions(self) -> np.ndarray:
         return self.body.joint_states(ROOT_JOINTS)[0]
@@ -190,19 +202,20 @@ class SimMushroom:
         return self.body.link_pose(STEM_LINK)
 
     def axis(self) -> np.ndarray:
-        return Rotation.from_quat(self.stem_pose().orientation).apply([0.0, 0.0, 1.0])
+        return z_axis(self.stem_pose().orientation)
+
+    def point_on_axis(self, height_m: float) -> np.ndarray:
+        """The point ``height_m`` up the stem axis from the root, world frame."""
+        pose = self.stem_pose()
+        return pose.position + height_m * z_axis(pose.orientation)
 
     def apex(self) -> np.ndarray:
-        pose = self.stem_pose()
-        return pose.position + Rotation.from_quat(pose.orientation).apply(
-            [0.0, 0.0, self.spec.stem_height + self.spec.cap_height])
+        return self.point_on_axis(self.spec.stem_height + self.spec.cap_height)
 
     def cap_centre(self) -> np.ndarray:
         """Centre of the cap underside (the stem top), world frame."""
-        pose = self.stem_pose()
-        return pose.position + Rotation.from_quat(pose.orientation).apply([0.0, 0.0, self.spec.stem_height])
+        return self.point_on_axis(self.spec.stem_height)
 
     def tilt_deg(self) -> float:
         """Angle between the stem axis now and its rest axis in the bed."""
-        rest = self.spec.axis
-        return math.degrees(math.acos(float(np.clip(np.dot(self.axis(), rest), -1.0, 1.0))))
+        return angle_deg(self.axis(), self._rest_axis)

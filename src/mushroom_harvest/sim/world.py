@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet
-from scipy.spatial.transform import Rotation, Slerp
 
 from ..config import Config
 from ..mushroom.model import root_stress
@@ -19,6 +18,7 @@ from ..scene import Scene
 from .bullet import Body, Pose, World
 from .gripper import Gripper
 from .mushroom import CAP_LINK, SimMushroom
+from .transforms import slerp
 
 CASING_RGBA = (0.36, 0.27, 0.2, 1.0)
 CASING_THICKNESS_M = 0.02
@@ -113,10 +113,11 @@ class BedSim:
         for i, m in enumerate(self.mushrooms):
             if not m.attached:
                 continue
-            w = m.root_wrench()
-            axial, bending, torsion, vm = root_stress(w.axial_N, w.bending_Nm, w.torque_Nm, m.spec.stem_diameter)
+            vm = m.von_mises()
             stress[i] = vm
             if vm > m.material.yield_stress_Pa:
+                w = m.root_wrench()
+                axial, bending, torsion, vm = root_stress(w.axial_N, w.bending_Nm, w.torque_Nm, m.spec.stem_diameter)
                 self.failures[i] = FailureRecord(self.world.time_s, float(axial), float(bending), float(torsion),
                                                  float(vm), m.tilt_deg(), float(m.apex()[2] - m.spec.apex[2]))
                 m.detach()
@@ -131,18 +132,21 @@ class BedSim:
         with accelerations of hundreds of m/s^2 and shake a held cap out of the grip."""
         peak = np.zeros(len(self.mushrooms))
         freed: list[int] = []
-        path = None
+        n = self._steps_per_control
+        poses: list[Pose] | None = None
         if gripper_target is not None:
             if self.gripper is None:
                 raise ValueError("a gripper target needs a gripper")
             start = self.gripper.target
-            ends = Rotation.from_quat([start.orientation, gripper_target.orientation])
-            path = (start.position, gripper_target.position, Slerp([0.0, 1.0], ends))
-        n = self._steps_per_control
+            s = np.arange(1, n + 1) / n
+            pos = start.position + s[:, None] * (gripper_target.position - start.position)
+            same = np.array_equal(start.orientation, gripper_target.orientation)
+            poses = [Pose(p, gripper_target.orientation if same else slerp(start.orientation,
+                                                                          gripper_target.orientation, si))
+                     for p, si in zip(pos, s, strict=True)]
         for k in range(n):
-            if path is not None and self.gripper is not None:
-                s = (k + 1) / n
-                self.gripper.move_to(Pose(path[0] + s * (path[1] - path[0]), path[2](s).as_quat()))
+            if poses is not None and self.gripper is not None:
+                self.gripper.move_to(poses[k])
             stress, new = self.step_physics()
             np.maximum(peak, stress, out=peak)
             freed.extend(new)

@@ -1,0 +1,178 @@
+"""The offline uprooting planner (paper section III-B, Fig. 6): MPPI in a master simulation.
+
+The master simulation starts with the gripper closed on the target cap. Every control step MPPI
+updates its plan through ``UprootEnv`` (K rollouts of T steps from the master's state, spread
+over worker processes), the master executes the first action, and the loop repeats until the
+freed mushroom reaches the goal of C_dist (within ``goal_tolerance_m``) or the time limit. The
+master's trajectory is the plan; its waypoints are extracted automatically.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..config import Config
+from ..mushroom.model import classify_motion
+from ..scene import Scene
+from .mppi import MPPI, MppiSettings
+from .uproot import (
+    QUANTITY_NAMES,
+    CostTerms,
+    Q,
+    UprootEnv,
+    UprootSim,
+    WorkerPool,
+    initial_plan,
+    picking_cost,
+    planning_scene,
+    resolve_workers,
+)
+from .waypoints import Waypoint, extract_waypoints
+
+#: progress(step, total_steps, executed step cost, von Mises stress (Pa), detached)
+Progress = Callable[[int, int, float, float, bool], None]
+
+
+@dataclass
+class PlanLog:
+    """The master's trajectory: one row per control step, the start state first."""
+
+    t_s: list[float] = field(default_factory=list)
+    quantities: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    best_cost: list[float] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+    frame_t_s: list[float] = field(default_factory=list)
+
+    def array(self) -> np.ndarray:
+        return np.asarray(self.quantities)
+
+
+@dataclass
+class PlanResult:
+    detached: bool
+    detach_time_s: float | None
+    tilt_at_detach_deg: float | None
+    lift_at_detach_mm: float | None
+    peak_grip_force_N: float
+    stress_at_detach: dict[str, float] | None
+    motion: str | None
+    planning_wall_s: float
+    sim_time_s: float
+    samples: int
+    horizon: int
+    seed: int
+    friction: float
+    workers: int
+    waypoints: list[Waypoint]
+    timing: dict[str, float]
+    log: PlanLog
+    terms: CostTerms
+    yield_stress_Pa: float
+    f_safe_N: float
+    reached_goal: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "detached": self.detached, "detach_time_s": self.detach_time_s,
+            "tilt_at_detach_deg": self.tilt_at_detach_deg, "lift_at_detach_mm": self.lift_at_detach_mm,
+            "peak_grip_force_N": self.peak_grip_force_N, "stress_at_detach": self.stress_at_detach,
+            "motion": self.motion, "reached_goal": self.reached_goal,
+            "planning_wall_s": self.planning_wall_s, "sim_time_s": self.sim_time_s,
+            "real_time_factor": self.sim_time_s / self.planning_wall_s if self.planning_wall_s > 0 else None,
+            "samples": self.samples, "horizon": self.horizon, "seed": self.seed, "cap_friction": self.friction,
+            "workers": self.workers, "timing_s": self.timing,
+            "waypoints": [w.as_dict() for w in self.waypoints],
+        }
+
+
+def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, workers: int = 0,
+                   progress: Progress | None = None, video_every: int = 0, run_full: bool = False,
+                   camera: Any = None) -> PlanResult:
+    """Plan the uprooting of ``target_id``; ``run_full`` carries on to the time limit after the
+    goal is reached (for benchmarks); ``video_every`` > 0 renders the master every n steps."""
+    wall0 = time.perf_counter()
+    nworkers = resolve_workers(workers)
+    sub = planning_scene(scene, target_id)
+    master = UprootSim(sub, target_id, cfg)
+    master.close_on_cap(cfg.mppi.initial_grip_N)
+    t_start = master.sim.time_s
+    pool = WorkerPool(sub, target_id, cfg, nworkers) if nworkers > 1 else None
+    env = UprootEnv(master, pool)
+    mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=seed, initial_plan=initial_plan(cfg))
+    log = PlanLog()
+    log.t_s.append(0.0)
+    log.quantities.append(master.quantities())
+    steps = round(cfg.mppi.time_limit_s / cfg.sim.control_dt_s)
+    planner_s = 0.0
+    reached = False
+
+    def frame() -> None:
+        if camera is not None:
+            log.frames.append(camera.rgb(master.sim.world))
+            log.frame_t_s.append(master.sim.time_s - t_start)
+
+    if video_every:
+        frame()
+    try:
+        for k in range(steps):
+            result = mppi.update(env)
+            planner_s += result.stats.arithmetic_s + result.stats.sample_s
+            q = master.apply(result.action)
+            if pool is not None:
+                pool.record(result.action, q)
+            log.t_s.append(master.sim.time_s - t_start)
+            log.quantities.append(q)
+            log.actions.append(result.action)
+            log.best_cost.append(result.stats.cost_min)
+            if video_every and (k + 1) % video_every == 0:
+                frame()
+            attached = q[Q["attached"]] > 0.5
+            if progress is not None:
+                c = picking_cost(q[None, None], master.goal, cfg, master.mushroom.material.yield_stress_Pa).total
+                progress(k + 1, steps, float(c[0, 0]), float(q[Q["von_mises_Pa"]]), not attached)
+            if not attached and np.linalg.norm(master.goal - q[3:6]) < cfg.cost.goal_tolerance_m:
+                reached = True
+                if not run_full:
+                    break
+    finally:
+        if pool is not None:
+            pool.close()
+    wall = time.perf_counter() - wall0
+    qa = log.array()
+    terms = picking_cost(qa, master.goal, cfg, master.mushroom.material.yield_stress_Pa)
+    fail = master.sim.failures[master.index]
+    detach_t = None if fail is None else fail.time_s - t_start
+    keep: dict[int, str] = {0: "contact"}
+    if detach_t is not None:
+        keep[int(np.searchsorted(np.asarray(log.t_s), detach_t - 1e-9))] = "detach"
+    tcp = qa[:, 0:3]
+    quats = qa[:, Q["qx"]:Q["qw"] + 1]
+    waypoints = extract_waypoints(np.asarray(log.t_s), tcp, quats, keep)
+    stress = None if fail is None else {"axial_Pa": fail.axial_Pa, "bending_Pa": fail.bending_Pa,
+                                        "torsion_Pa": fail.torsion_Pa}
+    motion = None if fail is None else classify_motion(fail.axial_Pa, fail.bending_Pa, fail.torsion_Pa)
+    times = env.times
+    timing = {"total": wall, "rollouts": times.rollout_s, "stepping": times.stepping_s,
+              "state_sync": times.sync_s, "inter_process": times.ipc_s, "cost": times.cost_s,
+              "planner_arithmetic": planner_s, "updates": float(times.updates)}
+    out = PlanResult(
+        detached=fail is not None, detach_time_s=detach_t,
+        tilt_at_detach_deg=None if fail is None else fail.tilt_deg,
+        lift_at_detach_mm=None if fail is None else fail.apex_rise_m * 1e3,
+        peak_grip_force_N=float(qa[:, Q["grip_N"]].max()), stress_at_detach=stress, motion=motion,
+        planning_wall_s=wall, sim_time_s=float(log.t_s[-1]), samples=cfg.mppi.samples,
+        horizon=cfg.mppi.horizon, seed=seed, friction=master.mushroom.material.cap_lateral_friction,
+        workers=nworkers, waypoints=waypoints, timing=timing, log=log, terms=terms,
+        yield_stress_Pa=master.mushroom.material.yield_stress_Pa, f_safe_N=cfg.gripper.f_safe_N,
+        reached_goal=reached)
+    master.close()
+    return out
+
+
+__all__ = ["QUANTITY_NAMES", "PlanLog", "PlanResult", "plan_uprooting"]

@@ -1,0 +1,390 @@
+"""The uprooting task: PyBullet rollouts of the gripper on a mushroom, and the picking cost.
+
+This module is the only place where the planner's abstract actions meet the engine. The MPPI
+planner (``mppi.py``) sees only ``UprootEnv``, a ``RolloutEnv``.
+
+Action space (U = 7, ``interface.ACTION_NAMES``)
+    ``(vx, vy, vz)`` the TCP's linear velocity in the world frame (m/s) and ``(wx, wy, wz)`` the
+    hand's angular velocity about the TCP in the world frame (rad/s), each bounded by the gentle-
+    picking limits of ``MppiConfig`` (0.1 m/s, 1 rad/s) and rate-limited by its acceleration
+    bounds; then ``grip``, the commanded total squeeze in units of f_safe (``F = grip * f_safe``,
+    bounded to ``[0, max_grip_N / f_safe]``). Table III's sigma ``[diag(0.1), 0.05]`` is the noise
+    std: 0.1 m/s or rad/s on each twist component, 0.05 f_safe (0.15 N) on the grip.
+    The twist is integrated into the flange constraint's *target* pose each control step, so the
+    hand's lag behind its target does not accumulate.
+
+Cost per control step (eq. 4-7, weights of ``CostConfig``)
+    C_dist   = w_d ||p_EE - p_M|| + w_Mp ||p_G - p_M||                          (eq. 5)
+               p_EE the TCP, p_M the centre of the cap's margin (where it is held), p_G the cap's
+               start position raised by ``goal_offset_m``
+    C_force  = w_f * F if F > f_safe else 0                                       (eq. 6, as the
+               text reads it: penalise force *outside* the safe limit; eq. 6 as printed
+               penalises force below it). F is the measured total normal force of the fingers.
+    C_stress = -w_sigma * sigma_VM while attached, -w_sigma * S_y once detached     (eq. 7)
+               Held at S_y after failure so that the reward does not vanish at success (the
+               literal eq. 7 teaches the planner to hold the root just below yield).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..config import Config, ConfigError
+from ..mushroom.geometry import margin_height
+from ..mushroom.model import root_stress
+from ..scene import Scene
+from ..sim.bullet import Pose
+from ..sim.gripper import TCP_OFFSET_M, tcp_of, top_down
+from ..sim.mushroom import SimMushroom
+from ..sim.transforms import quat_from_rotvec, quat_mul, z_axis
+from ..sim.world import BedSim, SimState
+
+#: Per-step quantities recorded in every rollout, in this order (the last axis of ``Quantities``).
+QUANTITY_NAMES: tuple[str, ...] = (
+    "tcp_x", "tcp_y", "tcp_z", "cap_x", "cap_y", "cap_z", "grip_N", "von_mises_Pa", "attached",
+    "axial_Pa", "bending_Pa", "torsion_Pa", "tilt_deg", "apex_z",
+    "qx", "qy", "qz", "qw",  # the hand's orientation (for waypoints)
+)
+Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
+
+
+def grip_point(spec) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Where the fingers hold a cap: the middle of its margin band, on the stem axis."""
+    return spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2.0
+
+
+def planning_scene(scene: Scene, target_id: int, radius_m: float = 0.06) -> Scene:
+    """The target and the neighbours whose caps lie within ``radius_m`` of it (obstacles)."""
+    target = scene.by_id(target_id)
+    near = tuple(m for m in scene.mushrooms
+                 if m.id == target_id or np.linalg.norm(m.cap_base_centre - target.cap_base_centre) < radius_m)
+    return Scene(scene.bed, near)
+
+
+@dataclass
+class EnvState:
+    """Everything needed to continue a rollout from the master: the simulation state and the
+    planner-side command memory (last twist, for the acceleration bound)."""
+
+    sim: SimState
+    twist: np.ndarray
+
+
+class UprootSim:
+    """One engine instance of the uprooting task (the master, or a rollout worker's copy)."""
+
+    def __init__(self, scene: Scene, target_id: int, cfg: Config) -> None:
+        self.cfg, self.scene, self.target_id = cfg, scene, target_id
+        self.sim = BedSim(scene, cfg)
+        self.mushroom: SimMushroom = self.sim.mushroom(target_id)
+        spec = self.mushroom.spec
+        yaw = float(Rotation.from_quat(spec.orientation).as_euler("xyz")[2])
+        self.grasp = top_down(grip_point(spec), yaw)
+        self.gripper = self.sim.add_gripper(self.grasp, opening_m=min(spec.cap_diameter + 0.01,
+                                                                      cfg.gripper.max_opening_m))
+        self.index = self.sim.mushrooms.index(self.mushroom)
+        self.cap0 = grip_point(spec)
+        self.goal = self.cap0 + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
+        self.apex0_z = float(spec.apex[2])
+        self.twist = np.zeros(6)
+        self._grip_height = spec.stem_height + margin_height(spec.cap_height) / 2.0
+        dt = cfg.sim.control_dt_s
+        self._dv = np.array([cfg.mppi.max_linear_accel_m_s2] * 3 + [cfg.mppi.max_angular_accel_rad_s2] * 3) * dt
+        self._vmax = np.array([cfg.mppi.max_linear_speed_m_s] * 3 + [cfg.mppi.max_angular_speed_rad_s] * 3)
+
+    # -- start state
+    def close_on_cap(self, grip_N: float, settle_s: float = 0.3) -> None:
+        """The master's start: the gripper closed on the target cap."""
+        self.gripper.close(grip_N)
+        self.sim.settle(settle_s)
+
+    # -- state
+    def save(self) -> EnvState:
+        return EnvState(self.sim.save(), self.twist.copy())
+
+    def restore(self, state: EnvState) -> None:
+        self.sim.restore(state.sim)
+        self.twist = state.twist.copy()
+
+    def discard(self, state: EnvState) -> None:
+        self.sim.discard(state.sim)
+
+    # -- stepping
+    def apply(self, action: np.ndarray) -> np.ndarray:
+        """One control step under ``action`` (7,); returns the step's quantities (QUANTITY_NAMES)."""
+        cfg = self.cfg
+        dt = cfg.sim.control_dt_s
+        want = np.clip(np.asarray(action[:6], dtype=float), -self._vmax, self._vmax)
+        self.twist = self.twist + np.clip(want - self.twist, -self._dv, self._dv)
+        target = self.gripper.target
+        tcp = target.position + TCP_OFFSET_M * z_axis(target.orientation) + self.twist[:3] * dt
+        orn = quat_mul(quat_from_rotvec(self.twist[3:] * dt), target.orientation)
+        flange = tcp - TCP_OFFSET_M * z_axis(orn)
+        grip = float(np.clip(action[6], 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N)) * cfg.gripper.f_safe_N
+        if abs(grip - self.gripper.grip_force_N) > 1e-9:
+            self.gripper.close(grip)
+        self.sim.step_control(Pose(flange, orn))
+        return self.quantities()
+
+    def quantities(self) -> np.ndarray:
+        m, g = self.mushroom, self.gripper
+        out = np.zeros(len(QUANTITY_NAMES))
+        hand = g.pose()
+        out[0:3] = tcp_of(hand)
+        out[3:6] = m.point_on_axis(self._grip_height)
+        out[Q["grip_N"]] = float(self.sim.grip_forces(self.target_id).sum())
+        if m.attached:
+            w = m.root_wrench()
+            axial, bending, torsion, vm = root_stress(w.axial_N, w.bending_Nm, w.torque_Nm, m.spec.stem_diameter)
+            out[Q["von_mises_Pa"]], out[Q["attached"]] = float(vm), 1.0
+            out[Q["axial_Pa"]], out[Q["bending_Pa"]], out[Q["torsion_Pa"]] = float(axial), float(bending), \
+                float(torsion)
+        out[Q["tilt_deg"]] = m.tilt_deg()
+        out[Q["apex_z"]] = float(m.apex()[2])
+        out[Q["qx"]:Q["qw"] + 1] = hand.orientation
+        return out
+
+    def rollouts(self, actions: np.ndarray) -> np.ndarray:
+        """Quantities (k, T, Q) of each action sequence (k, T, 7) from the current state."""
+        start = self.save()
+        k, horizon, _ = actions.shape
+        out = np.zeros((k, horizon, len(QUANTITY_NAMES)))
+        for i in range(k):
+            self.restore(start)
+            for t in range(horizon):
+                out[i, t] = self.apply(actions[i, t])
+        self.restore(start)
+        self.discard(start)
+        return out
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+# ----------------------------------------------------------------------------- cost
+
+@dataclass(frozen=True)
+class CostTerms:
+    """The picking cost (eq. 4) split into its terms, each (..., T)."""
+
+    dist: np.ndarray
+    force: np.ndarray
+    stress: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        return self.dist + self.force + self.stress
+
+
+def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: float) -> CostTerms:
+    """Eq. 4-7 on quantities ``q`` (..., T, Q), vectorised over any leading batch axes."""
+    c = cfg.cost
+    tcp, cap = q[..., 0:3], q[..., 3:6]
+    dist = c.w_dist * np.linalg.norm(tcp - cap, axis=-1) + c.w_goal * np.linalg.norm(goal - cap, axis=-1)
+    grip = q[..., Q["grip_N"]]
+    force = np.where(grip > cfg.gripper.f_safe_N, c.w_force * grip, 0.0)
+    attached = q[..., Q["attached"]] > 0.5
+    stress = -c.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], yield_stress_Pa),
+                                    yield_stress_Pa)
+    return CostTerms(dist, force, stress)
+
+
+# ----------------------------------------------------------------------------- workers
+
+class WorkerError(RuntimeError):
+    """A rollout worker died or stopped answering."""
+
+
+def _worker_main(conn: Connection, scene: Scene, target_id: int, cfg: Config) -> None:
+    """A rollout worker: its own engine copy of the master, kept in step by replaying the
+    master's executed actions from the same start (the engine is deterministic, and an
+    in-memory restore is exact), then rolling out its share of the samples."""
+    usim = UprootSim(scene, target_id, cfg)
+    usim.close_on_cap(cfg.mppi.initial_grip_N)
+    shadow = usim.save()
+    try:
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                break
+            executed, expected, actions = msg
+            t0 = time.perf_counter()
+            if len(executed):
+                usim.restore(shadow)
+                for a in executed:
+                    q = usim.apply(a)
+                usim.discard(shadow)
+                shadow = usim.save()
+                if np.abs(q - expected).max() > 1e-9:
+                    conn.send(("desync", float(np.abs(q - expected).max())))
+                    continue
+            else:
+                usim.restore(shadow)
+            t_sync = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            q = usim.rollouts(actions)
+            conn.send((q, t_sync, time.perf_counter() - t0))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        usim.close()
+
+
+class WorkerPool:
+    """K rollouts spread over W processes, each with one engine instance.
+
+    Synchronisation: every worker holds a shadow copy of the master, built the same way. With
+    each batch the master sends the actions it executed since the last batch (and the
+    quantities they gave); the worker replays them on its shadow and checks it arrived at the
+    master's state (``WorkerError`` if not), then rolls out its share from there. A PyBullet
+    state file would be the other way, but restoring one into a client with another history
+    did not reproduce the master (8 kPa of root stress apart after a detaching rollout)."""
+
+    def __init__(self, scene: Scene, target_id: int, cfg: Config, workers: int, timeout_s: float = 120.0) -> None:
+        ctx = mp.get_context("spawn")
+        self.timeout_s = timeout_s
+        self.procs: list[Any] = []
+        self.conns: list[Connection] = []
+        self.executed: list[np.ndarray] = []
+        self.expected: np.ndarray | None = None
+        for _ in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_main, args=(child, scene, target_id, cfg), daemon=True)
+            proc.start()
+            self.procs.append(proc)
+            self.conns.append(parent)
+
+    def record(self, action: np.ndarray, quantities: np.ndarray) -> None:
+        """The master executed ``action`` and arrived at ``quantities``."""
+        self.executed.append(np.asarray(action, dtype=float).copy())
+        self.expected = quantities.copy()
+
+    def _receive(self, i: int) -> Any:
+        conn = self.conns[i]
+        deadline = time.monotonic() + self.timeout_s
+        while not conn.poll(0.05):
+            if not self.procs[i].is_alive():
+                raise WorkerError(f"rollout worker {i} died (exit code {self.procs[i].exitcode})")
+            if time.monotonic() > deadline:
+                raise WorkerError(f"rollout worker {i} gave no answer within {self.timeout_s:.0f} s")
+        try:
+            return conn.recv()
+        except (EOFError, OSError):
+            raise WorkerError(f"rollout worker {i} died (exit code {self.procs[i].exitcode})") from None
+
+    def run(self, actions: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        """Quantities (K, T, Q) for ``actions`` (K, T, U); timing split in the second value."""
+        t0 = time.perf_counter()
+        chunks = np.array_split(np.arange(len(actions)), len(self.conns))
+        executed = np.asarray(self.executed)
+        for conn, idx in zip(self.conns, chunks, strict=True):
+            conn.send((executed, self.expected, actions[idx]))
+        self.executed = []
+        parts, busy, sync = [], [], []
+        for i in range(len(self.conns)):
+            reply = self._receive(i)
+            if isinstance(reply[0], str):
+                raise WorkerError(f"rollout worker {i} lost step with the master (state differs by {reply[1]:.3g})")
+            q, t_sync, t_roll = reply
+            parts.append(q)
+            sync.append(t_sync)
+            busy.append(t_roll)
+        wall = time.perf_counter() - t0
+        return np.concatenate(parts), {"sync_s": max(sync), "worker_busy_s": max(busy),
+                                       "ipc_s": max(0.0, wall - max(sync) - max(busy))}
+
+    def close(self) -> None:
+        for conn in self.conns:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                conn.send(None)
+        for proc in self.procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+
+
+# ----------------------------------------------------------------------------- the RolloutEnv
+
+@dataclass
+class RolloutTimes:
+    """Where the rollout time goes, summed over updates (s)."""
+
+    rollout_s: float = 0.0   # wall time inside the env, workers or in-process
+    stepping_s: float = 0.0  # the busiest worker's simulation time (or in-process simulation)
+    sync_s: float = 0.0      # workers replaying the master's executed steps
+    ipc_s: float = 0.0       # inter-process traffic and waiting
+    cost_s: float = 0.0      # cost evaluation
+    updates: int = 0
+
+
+@dataclass
+class UprootEnv:
+    """The ``RolloutEnv`` of the uprooting task over a master ``UprootSim``."""
+
+    master: UprootSim
+    pool: WorkerPool | None = None
+    times: RolloutTimes = field(default_factory=RolloutTimes)
+    last_quantities: np.ndarray | None = None
+    last_terms: CostTerms | None = None
+
+    @property
+    def action_dim(self) -> int:
+        return 7
+
+    @property
+    def action_low(self) -> np.ndarray:
+        m = self.master.cfg.mppi
+        return np.array([-m.max_linear_speed_m_s] * 3 + [-m.max_angular_speed_rad_s] * 3 + [0.0])
+
+    @property
+    def action_high(self) -> np.ndarray:
+        m, g = self.master.cfg.mppi, self.master.cfg.gripper
+        return np.array([m.max_linear_speed_m_s] * 3 + [m.max_angular_speed_rad_s] * 3 + [m.max_grip_N / g.f_safe_N])
+
+    def rollout(self, actions: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        if self.pool is None:
+            q = self.master.rollouts(np.asarray(actions))
+            self.times.stepping_s += time.perf_counter() - t0
+        else:
+            q, split = self.pool.run(np.asarray(actions))
+            self.times.stepping_s += split["worker_busy_s"]
+            self.times.sync_s += split["sync_s"]
+            self.times.ipc_s += split["ipc_s"]
+        t1 = time.perf_counter()
+        terms = picking_cost(q, self.master.goal, self.master.cfg, self.master.mushroom.material.yield_stress_Pa)
+        self.times.cost_s += time.perf_counter() - t1
+        self.times.rollout_s += time.perf_counter() - t0
+        self.times.updates += 1
+        self.last_quantities, self.last_terms = q, terms
+        return terms.total
+
+
+def resolve_workers(requested: int) -> int:
+    """0 means one worker per CPU core; 1 means roll out in the master's process."""
+    if requested < 0:
+        raise ConfigError(f"--workers = {requested}: must be >= 0")
+    return (os.cpu_count() or 1) if requested == 0 else requested
+
+
+def initial_plan(cfg: Config) -> np.ndarray:
+    """The mean plan MPPI starts from: hold still, keep the start grip."""
+    plan = np.zeros((cfg.mppi.horizon, 7))
+    plan[:, 6] = cfg.mppi.initial_grip_N / cfg.gripper.f_safe_N
+    return plan
+
+
+def angle_between_deg(q1: np.ndarray, q2: np.ndarray) -> float:
+    """Rotation angle between two quaternions [x, y, z, w] (deg)."""
+    d = abs(float(np.dot(q1, q2)) / (np.linalg.norm(q1) * np.linalg.norm(q2)))
+    return math.degrees(2.0 * math.acos(min(1.0, d)))
