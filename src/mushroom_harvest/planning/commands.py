@@ -138,15 +138,26 @@ def abtest_summary(results: dict[str, list[PlanResult]], f_safe_N: float) -> dic
     }
 
 
+def sized_mushroom(cap_diameter_m: float) -> Scene:
+    """The default mushroom scaled to another harvest size: the cap height and stem diameter
+    keep the default's proportions (0.44 and 1/3 of the cap), the stem stays 30 mm tall."""
+    if not 0.02 <= cap_diameter_m <= 0.08:
+        raise ConfigError(f"--cap-diameter = {cap_diameter_m}: must be 0.02 <= x <= 0.08 (m)")
+    return single_mushroom_scene(cap_diameter=cap_diameter_m, cap_height=cap_diameter_m * 0.020 / 0.045,
+                                 stem_diameter=cap_diameter_m / 3.0)
+
+
 @click.command("abtest")
 @click.option("--seeds", type=int, default=5, show_default=True, help="number of seeds (0, 1, ...)")
+@click.option("--cap-diameter", type=float, default=0.045, show_default=True,
+              help="cap diameter of the mushroom (m); the rest scales with it")
 @click.option("--samples", type=int, default=None, help="MPPI samples K (default 60)")
 @click.option("--horizon", type=int, default=None, help="MPPI horizon T (default 20)")
 @click.option("--workers", type=int, default=None)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None)
 @click.option("--out", type=click.Path(file_okay=False), required=True)
-def abtest_cmd(seeds: int, samples: int | None, horizon: int | None, workers: int | None,
-               config_path: str | None, out: str) -> None:
+def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: int | None,
+               workers: int | None, config_path: str | None, out: str) -> None:
     """The paper's AB test: case A cap friction 1.0, case B 0.3, all else equal, over seeds."""
     from ..report.plots import plot_abtest
 
@@ -154,7 +165,7 @@ def abtest_cmd(seeds: int, samples: int | None, horizon: int | None, workers: in
         raise ConfigError(f"--seeds = {seeds}: must be >= 1")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    scene, target = single_mushroom_scene(), 0
+    scene, target = sized_mushroom(cap_diameter), 0
     results: dict[str, list[PlanResult]] = {"A": [], "B": []}
     for seed in range(seeds):
         for case, mu in (("A", 1.0), ("B", 0.3)):
@@ -170,6 +181,7 @@ def abtest_cmd(seeds: int, samples: int | None, horizon: int | None, workers: in
             click.echo(f"  seed {seed} case {case}: {r.motion or 'not detached'}, tilt "
                        f"{r.tilt_at_detach_deg or 0:.1f} deg, peak grip {r.peak_grip_force_N:.2f} N")
     summary = abtest_summary(results, results["A"][0].f_safe_N)
+    summary["mushroom"] = scene.mushrooms[0].to_dict()
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_abtest(results["A"][0], results["B"][0], out_dir / "fig7.png")
     click.echo(f"AB test: {summary['passed']}/{summary['of']} seeds as the paper (A pulls, B bends); "

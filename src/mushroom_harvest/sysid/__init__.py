@@ -116,7 +116,7 @@ accepts as it is::
 
     mushroom:
       measured_young_modulus_Pa: 4.95e5    # E as fitted
-      young_modulus_Pa: 4.95e4             # E * scale, what the simulation uses
+      young_modulus_Pa: 9.9e4              # E * scale, what the simulation uses
       poisson_ratio: 0.294
       bend_anisotropy: 0.2
       yield_stress_Pa: 7985
@@ -133,11 +133,11 @@ S_y / E, 1 / scale times larger in simulation than in the measurement).
 
 Root length. A specimen's ``root_length_m`` is the length its strain is measured over; it
 cancels out of the moduli, which are material properties. The simulation's ``root_length_m``
-is the rod of eq. 1 there (by default the stem, 0.03 m), a modelling choice tied to the
+is the rod of eq. 1 there (by default the root zone, 0.015 m), a modelling choice tied to the
 standing bound ``K_bend > m g h``. By default (``--root-length config``) the fragment leaves it
 out, so the simulation keeps its rod and takes the identified material. Note what that means
 for bending: eq. 1's ``G A L`` grows with L while a real beam's ``E I / L`` falls, so the
-anisotropy factor identified on a 10 mm root gives a 30 mm simulated rod three times the
+anisotropy factor identified on a 10 mm root gives a 15 mm simulated rod 1.5 times the
 specimen's bending stiffness (at the scaled E); that is eq. 1's reading, not the fit.
 ``--root-length measured`` writes the specimens' median root length instead, which makes the
 simulated K_pull, K_bend, K_rot those of the specimens times the scale - and usually fails the

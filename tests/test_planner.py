@@ -1,0 +1,160 @@
+"""The uprooting planner: costs (eq. 4-7), the rollout environment, workers, waypoints, and a
+reduced version of the paper's AB test (Fig. 7)."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mushroom_harvest.config import Config
+from mushroom_harvest.planning.uproot import (
+    QUANTITY_NAMES,
+    Q,
+    UprootSim,
+    WorkerError,
+    WorkerPool,
+    initial_plan,
+    picking_cost,
+)
+from mushroom_harvest.planning.waypoints import extract_waypoints, max_deviation
+from mushroom_harvest.scene import single_mushroom_scene
+
+
+def _quantities(n: int) -> np.ndarray:
+    return np.zeros((n, len(QUANTITY_NAMES)))
+
+
+def test_cost_terms_follow_eq4_to_7() -> None:
+    cfg = Config()
+    goal = np.array([0.0, 0.0, 0.1])
+    q = _quantities(4)
+    q[:, 0:3] = [0.0, 0.0, 0.05]           # TCP
+    q[:, 3:6] = [0.0, 0.01, 0.05]          # cap, 1 cm beside the TCP
+    q[:, Q["grip_N"]] = [2.0, 2.99, 3.01, 5.0]
+    q[:, Q["attached"]] = [1, 1, 0, 0]
+    q[:, Q["von_mises_Pa"]] = [1000.0, 9000.0, 0.0, 0.0]
+    terms = picking_cost(q, goal, cfg, yield_stress_Pa=8000.0)
+    dist = cfg.cost.w_dist * 0.01 + cfg.cost.w_goal * math.hypot(0.01, 0.05)
+    np.testing.assert_allclose(terms.dist, dist)
+    # eq. 6 as the text reads it: nothing inside the safe limit, w_f * F outside it
+    np.testing.assert_allclose(terms.force, [0.0, 0.0, cfg.cost.w_force * 3.01, cfg.cost.w_force * 5.0])
+    # eq. 7, held at S_y once detached (and capped there while attached)
+    np.testing.assert_allclose(terms.stress, -cfg.cost.w_stress * np.array([1000.0, 8000.0, 8000.0, 8000.0]))
+    np.testing.assert_allclose(terms.total, terms.dist + terms.force + terms.stress)
+    # each term can be switched off from the configuration
+    off = cfg.replace(cost={"w_force": 0.0, "w_stress": 0.0})
+    t2 = picking_cost(q, goal, off, 8000.0)
+    assert not t2.force.any() and not t2.stress.any()
+
+
+def test_twist_is_bounded_in_speed_and_acceleration() -> None:
+    cfg = Config().replace(mushroom={"cap_lateral_friction": 1.0})
+    u = UprootSim(single_mushroom_scene(), 0, cfg)
+    try:
+        u.close_on_cap(cfg.mppi.initial_grip_N)
+        z0 = u.gripper.target.position[2]
+        action = np.zeros(7)
+        action[2], action[6] = 5.0, 2.0 / 3.0  # ask for 5 m/s up
+        dz = []
+        for _ in range(15):
+            before = u.gripper.target.position[2]
+            u.apply(action)
+            dz.append(u.gripper.target.position[2] - before)
+        speeds = np.array(dz) / cfg.sim.control_dt_s
+        accel_step = cfg.mppi.max_linear_accel_m_s2 * cfg.sim.control_dt_s
+        assert np.all(np.diff(np.r_[0.0, speeds]) <= accel_step + 1e-9)  # acceleration bound
+        assert speeds.max() == pytest.approx(cfg.mppi.max_linear_speed_m_s)  # speed bound
+        assert u.gripper.target.position[2] - z0 == pytest.approx(np.sum(dz))
+    finally:
+        u.close()
+
+
+def test_workers_reproduce_in_process_rollouts_through_a_detachment() -> None:
+    cfg = Config().replace(mushroom={"cap_lateral_friction": 1.0})
+    scene = single_mushroom_scene()
+    master = UprootSim(scene, 0, cfg)
+    master.close_on_cap(cfg.mppi.initial_grip_N)
+    pool = WorkerPool(scene, 0, cfg, workers=2)
+    try:
+        rng = np.random.default_rng(0)
+        attached = []
+        for _ in range(6):
+            attached.append(master.mushroom.attached)
+            actions = np.zeros((4, 10, 7))
+            actions[..., 6] = 2.0 / 3.0
+            actions[..., 2] = 0.06 + rng.normal(0, 0.02, (4, 10))
+            q_pool, _ = pool.run(actions)
+            q_here = master.rollouts(actions)
+            assert np.array_equal(q_pool, q_here)
+            for k in range(4):  # the master moves on; the workers must follow
+                q = master.apply(actions[0, k])
+                pool.record(actions[0, k], q)
+        assert attached[0] and not attached[-1], f"the test should cross a detachment: {attached}"
+    finally:
+        pool.close()
+        master.close()
+
+
+def test_a_dead_worker_is_reported_not_waited_on() -> None:
+    cfg = Config()
+    pool = WorkerPool(single_mushroom_scene(), 0, cfg, workers=2, timeout_s=30)
+    try:
+        actions = np.zeros((2, 3, 7))
+        actions[..., 6] = 2.0 / 3.0
+        pool.run(actions)
+        os.kill(pool.procs[1].pid, signal.SIGKILL)
+        with pytest.raises(WorkerError, match="worker 1 died"):
+            pool.run(actions)
+    finally:
+        pool.close()
+
+
+def _path(n: int = 101) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.linspace(0.0, 1.0, n)
+    pos = np.c_[0.02 * np.sin(np.pi * t), np.zeros(n), 0.05 * t]           # an arc, then ...
+    rot = Rotation.from_rotvec(np.c_[np.radians(30) * np.minimum(t * 2, 1), np.zeros(n), np.zeros(n)])
+    return t, pos, rot.as_quat()
+
+
+def test_waypoints_keep_the_path_within_2mm_and_2deg() -> None:
+    t, pos, quats = _path()
+    wps = extract_waypoints(t, pos, quats, keep={0: "contact", 40: "detach"})
+    dp, da = max_deviation(t, pos, quats, wps)
+    assert dp <= 2.0 and da <= 2.0
+    assert wps[0].label == "contact" and "detach" in [w.label for w in wps]
+    assert len(wps) < 15  # few: a path of 101 poses needs only a handful
+    # a straight line at constant orientation needs nothing between its ends
+    line = extract_waypoints(t, np.c_[t, t, t] * 0.01, np.tile([0, 0, 0, 1.0], (len(t), 1)), keep={})
+    assert len(line) == 2
+
+
+def test_initial_plan_holds_still_at_the_start_grip() -> None:
+    cfg = Config()
+    plan = initial_plan(cfg)
+    assert plan.shape == (cfg.mppi.horizon, 7)
+    assert not plan[:, :6].any() and np.allclose(plan[:, 6] * cfg.gripper.f_safe_N, cfg.mppi.initial_grip_N)
+
+
+@pytest.mark.slow
+def test_reduced_ab_test_pull_at_high_friction_bend_at_low() -> None:
+    """Paper Fig. 7, reduced (30 samples, 0.5 s, seed 0 for both cases): the same planner,
+    costs and start; only the cap friction differs."""
+    from mushroom_harvest.planning.planner import plan_uprooting
+
+    results = {}
+    for case, mu in (("A", 1.0), ("B", 0.3)):
+        cfg = Config().replace(mushroom={"cap_lateral_friction": mu}, mppi={"samples": 30, "time_limit_s": 0.5})
+        results[case] = plan_uprooting(single_mushroom_scene(), 0, cfg, seed=0, workers=2)
+    a, b = results["A"], results["B"]
+    limit = 1.05 * Config().gripper.f_safe_N
+    assert a.detached and b.detached
+    assert a.motion == "pull", a.stress_at_detach
+    assert b.motion == "bend", b.stress_at_detach
+    assert a.peak_grip_force_N <= limit and b.peak_grip_force_N <= limit
+    assert b.tilt_at_detach_deg > a.tilt_at_detach_deg
+    assert a.waypoints[0].label == "contact" and "detach" in [w.label for w in b.waypoints]
