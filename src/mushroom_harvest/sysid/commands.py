@@ -125,7 +125,7 @@ def params_text(result: SysIdResult, scale: float, scale_note: str, root_length:
                      "measured)")
     else:
         lines.append(f"# root_length_m not written: the simulation keeps its rod length "
-                     f"({base.mushroom.root_length_m:g} m, the stem); the specimens' median root length was "
+                     f"({base.mushroom.root_length_m:g} m, the root zone); the specimens' median root length was "
                      f"{result.root_length_m:.4g} m")
     lines.append(f"# {standing_check(cfg)}")
     lines += [f"# WARNING: {w}" for w in result.warnings]
