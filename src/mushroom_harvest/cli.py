@@ -113,15 +113,22 @@ def sim_cmd(config_path: str | None, scene_path: str | None, target: int | None,
 
 @cli.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
-def demo_cmd(out: str) -> None:
-    """The main job. Until the harvesting loop lands: the simulation demo at cap friction 0.3
-    (the gripper slips on a pure pull, then bends the mushroom free)."""
+@click.option("--samples", type=int, default=None, help="MPPI samples (default 60, Table III)")
+def demo_cmd(out: str, samples: int | None) -> None:
+    """The main job. Until the harvesting loop lands: MPPI plans the uprooting of one mushroom at
+    the realistic cap friction 0.3 (the bend must emerge), rendered to OUT/plan.mp4 with its
+    plots; then the scripted model demo (OUT/sim.mp4)."""
+    from .planning.commands import plan_cmd
     from .sim.demo import run_scripted_demo
 
     Path(out).mkdir(parents=True, exist_ok=True)
+    args = ["--friction", "0.3", "--video", "--out", out]
+    if samples is not None:
+        args += ["--samples", str(samples)]
+    plan_cmd.main(args, standalone_mode=False)
     result = run_scripted_demo(None, None, None, None, str(Path(out) / "sim.mp4"), str(Path(out) / "sim.png"))
-    click.echo(result.summary())
-    click.echo(f"wrote {out}/sim.mp4 and {out}/sim.png")
+    click.echo("scripted model demo: " + result.summary())
+    click.echo(f"wrote {out}/plan.json, plan.png, plan.mp4, sim.mp4, sim.png")
 
 
 from .planning.commands import abtest_cmd, plan_cmd  # noqa: E402

@@ -1,7 +1,7 @@
 """A scripted interaction that shows the mushroom model at work (``mushroom-harvest sim``).
 
 The motion is scripted on purpose: it is a demonstration of the *simulation*, not a plan. The
-gripper descends over the target cap, closes with the safe force f_safe, pulls gently, then
+gripper descends over the target cap, closes with 80% of the safe force f_safe, pulls gently, then
 rotates about the root (a bend) until the root fails, and lifts the freed mushroom away. With the
 default, realistic cap friction (0.3) the gentle pull alone cannot uproot the mushroom; the bend
 does, at a far lower force: the mechanics behind the paper's AB test.
@@ -112,7 +112,7 @@ def run_scripted_demo(config_path: str | None, scene_path: str | None, target: i
     phase_steps("settle", 0.1, None)
     phase_steps("approach", 0.6, lambda s: Pose(above.position + s * (grasp.position - above.position),
                                                 grasp.orientation))
-    gripper.close(f_safe)
+    gripper.close(0.8 * f_safe)  # a margin below f_safe for the transients of the motion
     phase_steps("close", 0.4, None)
     pulled = Pose(grasp.position + np.array([0.0, 0.0, 0.003]), grasp.orientation)
     phase_steps("pull", 0.4, lambda s: Pose(grasp.position + s * (pulled.position - grasp.position),
