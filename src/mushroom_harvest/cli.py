@@ -138,6 +138,10 @@ cli.add_command(sysid_cmd)
 cli.add_command(plan_cmd)
 cli.add_command(abtest_cmd)
 
+from .perception.commands import scan_cmd  # noqa: E402
+
+cli.add_command(scan_cmd)
+
 
 def main() -> None:
     """Entry point: one clear line and exit code 2 for any malformed input."""

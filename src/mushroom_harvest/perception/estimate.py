@@ -1,0 +1,450 @@
+"""Mushroom pose estimation on the fused point cloud, after Retsinas et al. 2023 and Mavridis et al.
+
+No learned model: geometry does it.
+
+1. Casing plane: RANSAC (Open3D ``segment_plane``), refined by least squares on its inliers;
+   points lower than ``min_height_m`` above it are dropped (casing, the visible foot of stems).
+2. Instances: a top-down height map of what is left, smoothed; every cap top is a local maximum
+   (at least ``peak_radius_m`` from a higher one); a marker watershed by immersion on the height
+   map grows one region per top, so touching caps split along the
+   valley between their domes; a region whose top rises less than ``peak_prominence_m`` above the
+   lowest point on the line to an adjacent region's top is merged into it (noise bumps on one cap).
+3. Per cap: a robust least-squares fit of the project's cap shape (``mushroom/geometry.py``: a
+   spherical dome on a vertical margin band) to the region's points, parameters apex (3), axis tilt
+   (2), cap radius and height ratio, started from a sphere through the points round the region's
+   top. A sphere has no axis of its own, so the axis comes from where the dome ends and the band
+   begins: the rim circle's centre relative to the sphere's, and the band's direction; a weak
+   prior on the tilt holds caps whose band is unseen. Points of a cluster are then reassigned to
+   the cap whose surface they lie on and the caps refitted, so that a neighbour's margin does not
+   drag a fit.
+4. Confidence: the share of the region's points on the fitted surface times a plausibility factor
+   of the fitted shape (diameter, height ratio, rim above the casing, enough points).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy import ndimage
+from scipy.optimize import least_squares
+
+from ..mushroom.geometry import MARGIN_FRACTION
+from . import EstimateConfig
+
+INLIER_M = 0.0015          # a point within this of the fitted surface counts as on it (m)
+GATE_M = 0.004             # points farther than this from a fit are not used in the next round (m)
+BELOW_RIM_M = 0.002        # points lower than this under the cap's underside are not the cap's (m)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One mushroom as perception sees it (world frame, metres)."""
+
+    apex: np.ndarray          # (3,) top of the cap on its axis
+    axis: np.ndarray          # (3,) unit stem axis, pointing up
+    cap_diameter: float
+    cap_height: float
+    score: float              # confidence in [0, 1]
+    n_points: int
+
+    def to_dict(self) -> dict[str, object]:
+        return {"apex": [round(float(v), 6) for v in self.apex], "axis": [round(float(v), 6) for v in self.axis],
+                "cap_diameter": round(float(self.cap_diameter), 6), "cap_height": round(float(self.cap_height), 6),
+                "score": round(float(self.score), 4)}
+
+
+@dataclass(frozen=True)
+class Plane:
+    """``normal . p + offset = 0``, unit normal pointing up (away from the casing)."""
+
+    normal: np.ndarray
+    offset: float
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.offset
+
+
+# ----------------------------------------------------------------------------- casing plane
+
+def fit_casing_plane(points: np.ndarray, threshold_m: float, seed: int = 0) -> tuple[Plane, np.ndarray]:
+    """The dominant plane (RANSAC) refined by least squares on its inliers, and the inlier mask."""
+    o3d.utility.random.seed(seed)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, idx = pc.segment_plane(distance_threshold=threshold_m, ransac_n=3, num_iterations=300)
+    inliers = np.zeros(len(points), dtype=bool)
+    inliers[np.asarray(idx, dtype=int)] = True
+    centre = points[inliers].mean(axis=0)
+    _, _, vt = np.linalg.svd(points[inliers] - centre, full_matrices=False)
+    normal = vt[2] if vt[2][2] > 0 else -vt[2]
+    return Plane(normal, -float(normal @ centre)), inliers
+
+
+# ----------------------------------------------------------------------------- instances
+
+@dataclass(frozen=True)
+class HeightMap:
+    """Top-down map of the highest point per cell, heights above the casing plane (m)."""
+
+    height: np.ndarray         # (ny, nx), NaN where empty
+    origin: np.ndarray         # (2,) world xy of cell (0, 0)'s corner
+    cell_m: float
+
+    def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ij = np.floor((xy - self.origin) / self.cell_m).astype(int)
+        ny, nx = self.height.shape
+        return np.clip(ij[:, 1], 0, ny - 1), np.clip(ij[:, 0], 0, nx - 1)
+
+
+def height_map(xy: np.ndarray, h: np.ndarray, cell_m: float) -> HeightMap:
+    """Max height per cell; empty cells filled from their neighbours (two passes of a 3x3 max)."""
+    lo = xy.min(axis=0) - 2 * cell_m
+    n = np.ceil((xy.max(axis=0) + 2 * cell_m - lo) / cell_m).astype(int)
+    grid = np.full((n[1], n[0]), -np.inf)
+    ij = np.floor((xy - lo) / cell_m).astype(int)
+    order = np.argsort(h)
+    grid[ij[order, 1], ij[order, 0]] = h[order]
+    for _ in range(2):
+        filled = ndimage.maximum_filter(grid, size=3)
+        grid = np.where(np.isfinite(grid), grid, filled)
+    return HeightMap(np.where(np.isfinite(grid), grid, np.nan), lo, cell_m)
+
+
+def _disk(radius_cells: int) -> np.ndarray:
+    r = np.arange(-radius_cells, radius_cells + 1)
+    return (r[:, None] ** 2 + r[None, :] ** 2) <= radius_cells**2
+
+
+def split_instances(hmap: HeightMap, cfg: EstimateConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Label image (0 = background, 1..K = caps) from a marker watershed on the height map, and
+    the world xy of each region's top, (K, 2)."""
+    h = np.nan_to_num(hmap.height, nan=0.0)
+    occupied = h > cfg.min_height_m
+    smooth = ndimage.gaussian_filter(h, sigma=1.5e-3 / hmap.cell_m)
+    radius = max(1, round(cfg.peak_radius_m / hmap.cell_m))
+    peaks = (smooth == ndimage.maximum_filter(smooth, footprint=_disk(radius))) & occupied
+    markers, k = ndimage.label(peaks)
+    if k == 0:
+        return np.zeros(h.shape, dtype=np.int32), np.zeros((0, 2))
+    labels = _flood(smooth, markers.astype(np.int32), occupied, FLOOD_STEP_M)
+    tops = np.asarray(ndimage.center_of_mass(peaks, markers, index=np.arange(1, k + 1))).reshape(-1, 2)
+    labels, tops = _merge_low_saddles(labels, tops, smooth, h, cfg.peak_prominence_m)
+    return labels, hmap.origin + (tops[:, ::-1] + 0.5) * hmap.cell_m
+
+
+FLOOD_STEP_M = 0.0005    # water-level step of the watershed (m)
+
+
+def _flood(height: np.ndarray, markers: np.ndarray, mask: np.ndarray, step_m: float) -> np.ndarray:
+    """Marker watershed by immersion: lower the water level from the highest top in ``step_m``
+    steps; at each level every region grows (8-connected) into the cells of ``mask`` at or above
+    it that touch it, until none is left. A cell so goes to the top it joins by the highest path,
+    which is what splits two domes along the valley between them. (``scipy.ndimage.watershed_ift``
+    does not do this: it costs a path by the cell it enters, not by its lowest point, and lets a
+    low ring of one region wrap round a neighbour's dome.)"""
+    labels = np.where(mask, markers, 0)
+    ring = np.ones((3, 3), dtype=bool)
+    lowest = float(height[mask].min()) if mask.any() else 0.0
+    for level in np.arange(float(height.max()), lowest - step_m, -step_m):
+        wet = mask & (height >= level)
+        while True:
+            grown = ndimage.grey_dilation(labels, footprint=ring)
+            new = wet & (labels == 0) & (grown > 0)
+            if not new.any():
+                break
+            labels[new] = grown[new]
+    return labels
+
+
+def _adjacent_pairs(labels: np.ndarray) -> set[tuple[int, int]]:
+    pairs: set[tuple[int, int]] = set()
+    for axis in (0, 1):
+        a = np.take(labels, range(labels.shape[axis] - 1), axis=axis)
+        b = np.take(labels, range(1, labels.shape[axis]), axis=axis)
+        m = (a != b) & (a > 0) & (b > 0)
+        pairs |= {(int(min(i, j)), int(max(i, j))) for i, j in zip(a[m], b[m], strict=True)}
+    return pairs
+
+
+def _merge_low_saddles(labels: np.ndarray, tops: np.ndarray, smooth: np.ndarray, raw: np.ndarray,
+                       prominence_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge a region into an adjacent one when its top (``tops[i - 1]``, the cell of region i's
+    peak) is less than ``prominence_m`` above the lowest raw height on the straight line between
+    the two tops; repeat until none is.
+
+    Between two caps that line crosses the valley at their rims (a drop of most of the dome
+    height, 10-20 mm); between two bumps of one cap it stays on the dome. The line is used rather
+    than the watershed boundary because next to a taller cap the boundary runs along that cap's
+    vertical margin, where the smoothed height of the lower side is lifted toward the band."""
+    tops = np.rint(tops).astype(int)
+    while True:
+        k = int(labels.max())
+        if k < 2:
+            return labels, tops.astype(float)
+        top_h = smooth[tops[:, 0], tops[:, 1]]
+        best: tuple[float, int, int] | None = None
+        for i, j in _adjacent_pairs(labels):
+            n = int(np.ceil(np.linalg.norm(tops[i - 1] - tops[j - 1]))) + 2
+            t = np.linspace(0.0, 1.0, n)[:, None]
+            line = np.rint(tops[i - 1] * (1 - t) + tops[j - 1] * t).astype(int)
+            saddle = float(raw[line[:, 0], line[:, 1]].min())
+            low, high = (i, j) if top_h[i - 1] < top_h[j - 1] else (j, i)
+            drop = top_h[low - 1] - saddle
+            if drop < prominence_m and (best is None or drop < best[0]):
+                best = (drop, low, high)
+        if best is None:
+            return labels, tops.astype(float)
+        _, low, high = best
+        labels[labels == low] = high
+        labels[labels > low] -= 1
+        tops = np.delete(tops, low - 1, axis=0)
+
+
+# ----------------------------------------------------------------------------- cap model
+
+def axis_of(tilt: np.ndarray) -> np.ndarray:
+    """Unit axis from the fit's tilt parameters (the axis is [tx, ty, 1] normalised: always up)."""
+    v = np.array([tilt[0], tilt[1], 1.0])
+    return v / np.linalg.norm(v)
+
+
+MAX_TILT = math.tan(math.radians(30.0))        # bound of the fitted tilt parameters
+HEIGHT_RATIO = (0.15, 0.6)                     # cap height / cap diameter (0.6: scene.py's limit)
+
+
+@dataclass(frozen=True)
+class CapFit:
+    """A fitted cap: ``params = [apex x, y, z, tilt x, tilt y, cap radius a, height / diameter]``."""
+
+    params: np.ndarray
+
+    @property
+    def apex(self) -> np.ndarray:
+        return self.params[:3]
+
+    @property
+    def axis(self) -> np.ndarray:
+        return axis_of(self.params[3:5])
+
+    @property
+    def radius(self) -> float:
+        return float(self.params[5])
+
+    @property
+    def height(self) -> float:
+        return float(2.0 * self.params[5] * self.params[6])
+
+    def underside_centre(self) -> np.ndarray:
+        return self.apex - self.height * self.axis
+
+    def residuals(self, points: np.ndarray) -> np.ndarray:
+        return cap_residuals(self.params, points)
+
+    def above_underside(self, points: np.ndarray) -> np.ndarray:
+        """Height of each point above the cap's underside, along the axis (m)."""
+        return (points - self.apex) @ self.axis + self.height
+
+
+def cap_residuals(params: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Signed distance (m, outside positive) of each point to the cap surface of ``params``.
+
+    ``params = [apex x, y, z, tilt x, tilt y, cap radius a, height ratio k]`` with cap height
+    ``h = 2 a k``. Profile in the cap's frame (zz above the underside, r from the axis): a vertical
+    band r = a for 0 <= zz <= b (b = MARGIN_FRACTION h), and a sphere of radius
+    R = (a^2 + hd^2) / (2 hd) (hd = h - b) centred at zz = h - R for zz >= b: the shape of
+    mushroom/geometry.py. The distance is to the nearer of the dome and the band (or their rims)."""
+    apex, u = params[:3], axis_of(params[3:5])
+    a = params[5]
+    h = 2.0 * a * params[6]
+    b = MARGIN_FRACTION * h
+    hd = h - b
+    R = (a * a + hd * hd) / (2.0 * hd)
+    w = points - apex
+    z = w @ u
+    zz = z + h
+    r = np.linalg.norm(w - z[:, None] * u, axis=1)
+    zc = h - R
+    rho = np.hypot(r, zz - zc)
+    on_arc = zc + R * (zz - zc) / np.maximum(rho, 1e-12) >= b
+    corner_top = np.hypot(r - a, zz - b)
+    d_dome = np.where(on_arc, np.abs(rho - R), corner_top)
+    corner_bottom = np.hypot(r - a, zz)
+    d_band = np.where((zz >= 0) & (zz <= b), np.abs(r - a), np.minimum(corner_top, corner_bottom))
+    inside = ((zz >= b) & (rho < R)) | ((zz >= 0) & (zz < b) & (r < a))
+    return np.where(inside, -1.0, 1.0) * np.minimum(d_dome, d_band)
+
+
+def _sphere_fit(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Algebraic least-squares sphere: |p|^2 = 2 c.p + (R^2 - |c|^2)."""
+    A = np.column_stack([2.0 * p, np.ones(len(p))])
+    sol, *_ = np.linalg.lstsq(A, (p * p).sum(axis=1), rcond=None)
+    c = sol[:3]
+    return c, float(math.sqrt(max(sol[3] + c @ c, 1e-12)))
+
+
+TOP_PATCH_M = 0.006        # the apex height starts at the points this near (xy) the region's top
+TYPICAL_HEIGHT_RATIO = 0.43  # cap height / diameter the fit starts from (harvest-size caps: 0.38-0.48)
+
+
+def initial_params(points: np.ndarray, top_xy: np.ndarray, area_m2: float, cfg: EstimateConfig) -> np.ndarray:
+    """Start of the cap fit: the apex at the region's top, the radius of a disc of the region's
+    plan area (the height map sees a cap's whole disc, less what a cluster neighbour hides), a
+    typical height ratio, the axis vertical."""
+    near = np.linalg.norm(points[:, :2] - top_xy, axis=1) < TOP_PATCH_M
+    ztop = float(np.percentile(points[near, 2], 90)) if near.sum() >= 10 else float(points[:, 2].max())
+    a = float(np.clip(math.sqrt(area_m2 / math.pi), 0.51 * cfg.min_cap_diameter_m, 0.49 * cfg.max_cap_diameter_m))
+    return np.array([top_xy[0], top_xy[1], ztop, 0.0, 0.0, a, TYPICAL_HEIGHT_RATIO])
+
+
+def fit_cap(points: np.ndarray, x0: np.ndarray, cfg: EstimateConfig, rng: np.random.Generator,
+            rounds: int = 4, max_points: int = 2000, soft_start: bool = True) -> tuple[CapFit, np.ndarray]:
+    """Robust fit of the cap model; returns the fit and the mask of the points it used last.
+
+    Scipy's bounded trust-region least squares on at most ``max_points`` points (a seeded
+    subsample), in rounds: the first with a soft-L1 loss of scale ``s = fit_loss_m`` from the start
+    (forgiving where the start is poor), then iteratively reweighted with the Cauchy loss, each
+    round dropping points far from the previous fit or below the cap's underside (stems,
+    neighbours) and weighting the rest by ``w = 1 / (1 + (r / s)^2)`` at the previous fit. The
+    Cauchy weight redescends: a neighbour's points caught in a region barely pull the fit
+    (soft-L1 alone let 5% of them drag a cap 15 deg over). Bounds: apex within 10 mm of the start,
+    tilt, radius and height ratio in their ranges.
+
+    A weak Gaussian prior on the tilt (std ``tilt_prior_deg``; mushrooms grow near upright) is one
+    more residual, ``sigma_n tan(tilt) / tan(tilt_prior)`` per axis with ``sigma_n = fit_loss_m / 2``
+    the point noise: it weighs like a single point, nothing where the margin band shows the axis,
+    but it holds a cap seen only on its dome (a sphere has no axis) from sliding its apex round the
+    sphere to a steep tilt. The trust-region steps use LSMR: the exact solver's SVD per step goes
+    through a threaded BLAS that is ten times slower than one thread on problems this small on a
+    shared machine."""
+    lo = np.array([x0[0] - 0.01, x0[1] - 0.01, x0[2] - 0.01, -MAX_TILT, -MAX_TILT,
+                   0.5 * cfg.min_cap_diameter_m, HEIGHT_RATIO[0]])
+    hi = np.array([x0[0] + 0.01, x0[1] + 0.01, x0[2] + 0.01, MAX_TILT, MAX_TILT,
+                   0.5 * cfg.max_cap_diameter_m, HEIGHT_RATIO[1]])
+    prior = 0.5 * cfg.fit_loss_m / math.tan(math.radians(cfg.tilt_prior_deg)) if cfg.tilt_prior_deg > 0 else 0.0
+    x = np.clip(x0, lo + 1e-9, hi - 1e-9)
+    fit = CapFit(x)
+    use = np.ones(len(points), dtype=bool)
+    scale = np.array([1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-3, 1e-2])
+    for round_ in range(rounds):
+        idx = np.flatnonzero(use)
+        if len(idx) < 20:
+            break
+        if len(idx) > max_points:
+            idx = rng.choice(idx, max_points, replace=False)
+        pts = points[idx]
+        first = round_ == 0 and soft_start
+        # sqrt of the Cauchy weight at the previous fit (1 in the soft-L1 round)
+        sw = np.ones(len(pts)) if first else 1.0 / np.sqrt(1.0 + (fit.residuals(pts) / cfg.fit_loss_m) ** 2)
+
+        def residuals(q: np.ndarray, pts: np.ndarray = pts, sw: np.ndarray = sw) -> np.ndarray:
+            return np.concatenate([sw * cap_residuals(q, pts), prior * q[3:5]])
+
+        res = least_squares(residuals, x, bounds=(lo, hi), x_scale=scale, tr_solver="lsmr",
+                            loss="soft_l1" if first else "linear", f_scale=cfg.fit_loss_m,
+                            max_nfev=100 if first else 50)
+        x = res.x
+        fit = CapFit(x)
+        use = (np.abs(fit.residuals(points)) < GATE_M) & (fit.above_underside(points) > -BELOW_RIM_M)
+    return fit, use
+
+
+# ----------------------------------------------------------------------------- the estimator
+
+def _score(fit: CapFit, points: np.ndarray, used: np.ndarray, rim_height_m: float, cfg: EstimateConfig) -> float:
+    """Confidence in [0, 1]: the share of the region's points on the fitted surface, times a
+    plausibility factor (diameter in range, height ratio inside its bounds, the cap's rim well above
+    the casing, enough points)."""
+    if not len(points):
+        return 0.0
+    inlier = float(np.mean(np.abs(fit.residuals(points)) < INLIER_M))
+    d = 2.0 * fit.radius
+    plausible = 1.0 if cfg.min_cap_diameter_m < d < cfg.max_cap_diameter_m else 0.0
+    k = fit.params[6]
+    edge = 0.02  # a ratio pinned at its bound is a fit that failed
+    plausible *= float(np.clip((k - HEIGHT_RATIO[0]) / edge, 0.0, 1.0)
+                       * np.clip((HEIGHT_RATIO[1] - k) / edge, 0.0, 1.0))
+    plausible *= float(np.clip(rim_height_m / 0.01, 0.0, 1.0))
+    plausible *= float(np.clip(used.sum() / max(cfg.min_points, 1), 0.0, 1.0))
+    return float(np.clip(inlier, 0.0, 1.0) * plausible)
+
+
+def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0) -> list[Detection]:
+    """Every mushroom on a fused cloud of a bed (world frame)."""
+    rng = np.random.default_rng(seed)
+    if len(points) < 100:
+        return []
+    plane, _ = fit_casing_plane(points, cfg.plane_threshold_m, seed)
+    heights = plane.height(points)
+    fg = heights > cfg.min_height_m
+    p, hgt = points[fg], heights[fg]
+    if len(p) < cfg.min_points:
+        return []
+    hmap = height_map(p[:, :2], hgt, cfg.grid_m)
+    labels, tops = split_instances(hmap, cfg)
+    iy, ix = hmap.cells(p[:, :2])
+    point_label = labels[iy, ix]
+    contested = _contested(labels, CONTESTED_CELLS)[iy, ix]
+    areas = np.bincount(labels.ravel(), minlength=int(labels.max()) + 1) * cfg.grid_m**2
+    fits: list[CapFit] = []
+    for lab in range(1, int(labels.max()) + 1):
+        mine = point_label == lab
+        if mine.sum() < cfg.min_points:
+            continue
+        x0 = initial_params(p[mine], tops[lab - 1], float(areas[lab]), cfg)
+        # The first fit leaves out the cells next to another region: a cell there holds the top of
+        # one cap and, below it, the edge of its neighbour. The refit below gets them back.
+        near = mine & ~contested & (np.linalg.norm(p[:, :2] - x0[:2], axis=1) < 1.5 * x0[5] + GATE_M)
+        fit, _ = fit_cap(p[near], x0, cfg, rng)
+        fits.append(fit)
+    if not fits:
+        return []
+    # Reassign points near several caps to the surface they lie on, then refit.
+    owner = _assign(p, fits)
+    detections = []
+    for i, first in enumerate(fits):
+        mine = owner == i
+        if mine.sum() < cfg.min_points:
+            continue
+        fit, used = fit_cap(p[mine], first.params, cfg, rng, rounds=2, soft_start=False)
+        rim_height = float(plane.height(fit.underside_centre()[None])[0])
+        score = _score(fit, p[mine], used, rim_height, cfg)
+        detections.append(Detection(fit.apex.copy(), fit.axis, 2.0 * fit.radius, fit.height, score, int(used.sum())))
+    detections = [d for d in detections if d.score >= cfg.min_score]
+    return _suppress_duplicates(detections, cfg.peak_radius_m)
+
+
+CONTESTED_CELLS = 2   # cells either side of a boundary between two regions
+
+
+def _contested(labels: np.ndarray, cells: int) -> np.ndarray:
+    """Cells of a region within ``cells`` of a cell of another region (not of the background)."""
+    size = 2 * cells + 1
+    higher = ndimage.grey_dilation(labels, size=size) > labels
+    lower = ndimage.grey_erosion(np.where(labels > 0, labels, np.iinfo(np.int32).max), size=size) < labels
+    return (labels > 0) & (higher | lower)
+
+
+def _assign(points: np.ndarray, fits: list[CapFit]) -> np.ndarray:
+    """Index of the fit whose surface each point is nearest (-1: none within GATE_M)."""
+    d = np.full((len(points), len(fits)), np.inf)
+    for i, f in enumerate(fits):
+        reach = np.linalg.norm(points[:, :2] - f.apex[:2], axis=1) < f.radius + 2 * GATE_M
+        if reach.any():
+            q = points[reach]
+            r = np.abs(f.residuals(q))
+            r[f.above_underside(q) < -BELOW_RIM_M] = np.inf
+            d[reach, i] = r
+    owner = np.argmin(d, axis=1)
+    owner[d.min(axis=1) > GATE_M] = -1
+    return owner
+
+
+def _suppress_duplicates(dets: list[Detection], radius_m: float) -> list[Detection]:
+    """Keep the best-scored of detections whose apexes lie closer than ``radius_m``."""
+    keep: list[Detection] = []
+    for d in sorted(dets, key=lambda d: -d.score):
+        if all(np.linalg.norm(d.apex - k.apex) >= radius_m for k in keep):
+            keep.append(d)
+    return keep

@@ -1,0 +1,148 @@
+"""TSDF fusion with Open3D: VGN's 40^3 grid over a 30 cm cube, a finer volume for the point cloud.
+
+VGN's volume (Breyer et al. 2020) is a cube of ``vgn_size_m`` centred on the bed in x and y whose
+bottom lies ``vgn_floor_m`` below the casing (VGN's table sits at finger depth above the cube's
+floor). Its grid is saved in VGN's convention: ``grid[i, j, k]`` is the voxel at index (x, y, z),
+value ``(tsdf + 1) / 2`` in (0, 1) near surfaces (0.5 on the surface) and 0 where unobserved or
+beyond the truncation band, the values Open3D's ``extract_voxel_grid`` gives VGN.
+
+The fine volume (``voxel_m``) gives the point cloud with normals that the pose estimation works on.
+It is Open3D's sparse ``VoxelBlockGrid`` (the tensor successor of ``ScalableTSDFVolume``, whose
+legacy implementation integrates nothing in the 0.20 wheel: every extraction comes back empty).
+Depth pixels whose points fall outside the bed (plus a margin) are not integrated: the casing
+around it only costs time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from ..scene import Bed
+from . import FusionConfig
+from .camera import DepthFrame
+
+BED_MARGIN_M = 0.01   # fused region beyond the bed's edge (m)
+MAX_HEIGHT_M = 0.15   # fused region above the casing (m)
+
+
+@dataclass(frozen=True)
+class VgnGrid:
+    """VGN's TSDF grid and where it is: voxel (i, j, k) spans ``origin + voxel_m * [i, i+1) ...``."""
+
+    grid: np.ndarray        # (R, R, R) float32
+    origin: np.ndarray      # (3,) world position of the cube's lower corner (m)
+    voxel_m: float
+
+    def save(self, path: str) -> None:
+        np.save(path, self.grid)
+
+
+@dataclass(frozen=True)
+class Fusion:
+    """What fusion hands on: the fused point cloud (world frame) with normals, and VGN's grid."""
+
+    points: np.ndarray      # (N, 3)
+    normals: np.ndarray     # (N, 3), unit, pointing out of the surface
+    vgn: VgnGrid
+
+    def point_cloud(self) -> o3d.geometry.PointCloud:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
+        pc.normals = o3d.utility.Vector3dVector(self.normals)
+        return pc
+
+
+def bed_box(bed: Bed, margin_m: float = BED_MARGIN_M, height_m: float = MAX_HEIGHT_M) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper corners of the region above the bed that is fused (world frame)."""
+    sx, sy = bed.size[0] / 2.0 + margin_m, bed.size[1] / 2.0 + margin_m
+    return (np.array([-sx, -sy, bed.casing_height - 0.02]), np.array([sx, sy, bed.casing_height + height_m]))
+
+
+def vgn_origin(bed: Bed, cfg: FusionConfig) -> np.ndarray:
+    """Lower corner of VGN's cube: centred on the bed, the casing ``vgn_floor_m`` above its floor."""
+    half = cfg.vgn_size_m / 2.0
+    return np.array([-half, -half, bed.casing_height - cfg.vgn_floor_m])
+
+
+def masked_depth(frame: DepthFrame, pose: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """The frame's depth with pixels whose world points (through ``pose``) leave ``box`` set to 0."""
+    k = frame.intrinsics
+    z = frame.depth_m
+    rx = ((np.arange(k.width, dtype=np.float32) - k.cx) / k.fx)[None, :]
+    ry = ((np.arange(k.height, dtype=np.float32) - k.cy) / k.fy)[:, None]
+    rot, t = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
+    keep = z > 0
+    for axis in range(3):   # world coordinate = (R @ [rx z, ry z, z])[axis] + t[axis]
+        w = (rot[axis, 0] * rx + rot[axis, 1] * ry + rot[axis, 2]) * z + t[axis]
+        keep &= (w >= box[0][axis]) & (w <= box[1][axis])
+    return np.where(keep, z, np.float32(0.0))
+
+
+def _rgbd(depth_m: np.ndarray) -> o3d.geometry.RGBDImage:
+    color = o3d.geometry.Image(np.zeros((*depth_m.shape, 3), dtype=np.uint8))
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        color, o3d.geometry.Image(np.ascontiguousarray(depth_m, dtype=np.float32)), depth_scale=1.0,
+        depth_trunc=1e3, convert_rgb_to_intensity=False)
+
+
+def _o3d_intrinsics(frame: DepthFrame) -> o3d.camera.PinholeCameraIntrinsic:
+    k = frame.intrinsics
+    return o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+
+
+def vgn_grid(volume: o3d.pipelines.integration.UniformTSDFVolume, resolution: int) -> np.ndarray:
+    """VGN's grid from Open3D's volume: ``(tsdf + 1) / 2`` where observed and |tsdf| < 0.98
+    (Open3D's ``extract_voxel_grid`` rule), else 0; index order (x, y, z)."""
+    values = np.asarray(volume.extract_volume_tsdf()).reshape(resolution, resolution, resolution, 2)
+    tsdf, weight = values[..., 0], values[..., 1]
+    keep = (weight > 0) & (tsdf < 0.98) & (tsdf >= -0.98)
+    return np.where(keep, (tsdf + 1.0) * 0.5, 0.0).astype(np.float32)
+
+
+def _block_count(bed: Bed, voxel_m: float, block_resolution: int = 16) -> int:
+    """Room for the blocks a bed's surfaces touch: a few layers over the fused area (the hash map
+    grows if that is too few)."""
+    block = voxel_m * block_resolution
+    lo, hi = bed_box(bed)
+    return int(8 * np.prod(np.ceil((hi[:2] - lo[:2]) / block))) + 256
+
+
+def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed, cfg: FusionConfig) -> Fusion:
+    """Integrate every frame at its (refined) pose into both volumes; extract the point cloud."""
+    box = bed_box(bed)
+    device = o3c.Device("CPU:0")
+    fine = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
+        voxel_size=cfg.voxel_m, block_resolution=16, block_count=_block_count(bed, cfg.voxel_m), device=device)
+    origin = vgn_origin(bed, cfg)
+    vgn_voxel = cfg.vgn_size_m / cfg.vgn_resolution
+    coarse = o3d.pipelines.integration.UniformTSDFVolume(
+        length=cfg.vgn_size_m, resolution=cfg.vgn_resolution, sdf_trunc=cfg.vgn_trunc_voxels * vgn_voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=origin.reshape(3, 1))
+    for frame, pose in zip(frames, poses, strict=True):
+        extrinsic = np.linalg.inv(pose)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(masked_depth(frame, pose, box))))
+        K = o3c.Tensor(frame.intrinsics.K, o3c.float64)
+        ext = o3c.Tensor(extrinsic, o3c.float64)
+        far = float(frame.depth_m.max()) + 0.1
+        blocks = fine.compute_unique_block_coordinates(depth, K, ext, depth_scale=1.0, depth_max=far,
+                                                       trunc_voxel_multiplier=cfg.trunc_voxels)
+        fine.integrate(blocks, depth, K, ext, depth_scale=1.0, depth_max=far,
+                       trunc_voxel_multiplier=cfg.trunc_voxels)
+        coarse.integrate(_rgbd(frame.depth_m), _o3d_intrinsics(frame), extrinsic)
+    # Open3D keeps voxels whose weight (views that saw them) is strictly above the threshold.
+    threshold = min(cfg.min_views, len(frames)) - 0.5
+    try:
+        cloud = fine.extract_point_cloud(weight_threshold=threshold)
+        points = cloud.point.positions.numpy().astype(float)
+        normals = cloud.point.normals.numpy().astype(float)
+    except RuntimeError:  # Open3D raises on an empty extraction (nothing was seen)
+        points, normals = np.zeros((0, 3)), np.zeros((0, 3))
+    inside = np.all((points >= box[0]) & (points <= box[1]), axis=1)
+    points, normals = points[inside], normals[inside]
+    order = np.lexsort(points.T[::-1])   # Open3D's hash map returns blocks in a thread-dependent order
+    return Fusion(points[order], normals[order], VgnGrid(vgn_grid(coarse, cfg.vgn_resolution), origin, vgn_voxel))
