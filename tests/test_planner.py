@@ -46,6 +46,9 @@ def test_cost_terms_follow_eq4_to_7() -> None:
     # eq. 7, held at S_y once detached (and capped there while attached)
     np.testing.assert_allclose(terms.stress, -cfg.cost.w_stress * np.array([1000.0, 8000.0, 8000.0, 8000.0]))
     np.testing.assert_allclose(terms.total, terms.dist + terms.force + terms.stress)
+    # eq. 6 as printed (force inside the limit) can be added; it is off by default
+    gentle = cfg.replace(cost={"w_grip": 0.1})
+    np.testing.assert_allclose(picking_cost(q, goal, gentle, 8000.0).force[:2], [0.2, 0.299])
     # each term can be switched off from the configuration
     off = cfg.replace(cost={"w_force": 0.0, "w_stress": 0.0})
     t2 = picking_cost(q, goal, off, 8000.0)

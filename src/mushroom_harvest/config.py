@@ -140,6 +140,9 @@ class CostConfig:
     w_force: float = _field(
         5.0, "omega_f: weight per newton of total grip force while it is above f_safe (eq. 6 as the "
              "text reads it); Table II's 0.005, which we read per millinewton", 0.0, 1e6, lo_open=False)
+    w_grip: float = _field(
+        0.0, "weight per newton of total grip force *inside* the safe limit (eq. 6 as printed; 0: off, "
+             "the text's reading)", 0.0, 1e6, lo_open=False)
     w_stress: float = _field(1.0e-4, "omega_sigma: root stress reward weight (eq. 7)", 0.0, 1e6,
                              lo_open=False)
     goal_offset_m: float = _field(0.05, "the goal is the cap's start position raised by this (m)", 0.0, 1.0)

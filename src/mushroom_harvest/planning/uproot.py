@@ -17,9 +17,10 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
     C_dist   = w_d ||p_EE - p_M|| + w_Mp ||p_G - p_M||                          (eq. 5)
                p_EE the TCP, p_M the centre of the cap's margin (where it is held), p_G the cap's
                start position raised by ``goal_offset_m``
-    C_force  = w_f * F if F > f_safe else 0                                       (eq. 6, as the
+    C_force  = w_f * F if F > f_safe else w_grip * F                             (eq. 6, as the
                text reads it: penalise force *outside* the safe limit; eq. 6 as printed
-               penalises force below it). F is the measured total normal force of the fingers.
+               penalises force below it, which ``w_grip`` > 0 adds; off by default).
+               F is the measured total normal force of the fingers.
     C_stress = -w_sigma * sigma_VM while attached, -w_sigma * S_y once detached     (eq. 7)
                Held at S_y after failure so that the reward does not vanish at success (the
                literal eq. 7 teaches the planner to hold the root just below yield).
@@ -192,7 +193,7 @@ def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: 
     tcp, cap = q[..., 0:3], q[..., 3:6]
     dist = c.w_dist * np.linalg.norm(tcp - cap, axis=-1) + c.w_goal * np.linalg.norm(goal - cap, axis=-1)
     grip = q[..., Q["grip_N"]]
-    force = np.where(grip > cfg.gripper.f_safe_N, c.w_force * grip, 0.0)
+    force = np.where(grip > cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
     attached = q[..., Q["attached"]] > 0.5
     stress = -c.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], yield_stress_Pa),
                                     yield_stress_Pa)
