@@ -40,6 +40,10 @@ def _field(default: Any, doc: str, lo: float | None = None, hi: float | None = N
                                             "lo_open": lo_open, "choices": choices})
 
 
+#: The public name for declaring a parameter in another stage's configuration section.
+param = _field
+
+
 def _range_text(meta: dict[str, Any]) -> str:
     if meta.get("choices"):
         return "one of " + ", ".join(meta["choices"])
@@ -200,28 +204,39 @@ class Config:
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "config") -> Config:
         """Build a validated configuration; raise ConfigError (one line) on the first problem."""
-        if data is None:
-            return cls()
-        if not isinstance(data, dict):
-            raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
-        sections = {}
-        for name, value in data.items():
-            if name not in _SECTIONS:
-                raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(_SECTIONS)})")
-            sections[name] = build_section(_SECTIONS[name], value, f"{where}: {name}")
-        return cls(**sections)
+        return cls(**build_sections(_SECTIONS, data, where))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     def replace(self, **sections: dict[str, Any]) -> Config:
         """A copy with some fields changed, validated: ``cfg.replace(mushroom={"cap_lateral_friction": 1})``."""
-        data = self.to_dict()
-        for name, values in sections.items():
-            if name not in _SECTIONS:
-                raise ConfigError(f"config: unknown section '{name}' (allowed: {', '.join(_SECTIONS)})")
-            data[name].update(values)
-        return Config.from_dict(data)
+        return Config.from_dict(replaced_sections(self, _SECTIONS, sections, "config"))
+
+
+def build_sections(sections: dict[str, type], data: Any, where: str) -> dict[str, Any]:
+    """Validate a mapping of named sections (each a dataclass in ``sections``)."""
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
+    out = {}
+    for name, value in data.items():
+        if name not in sections:
+            raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(sections)})")
+        out[name] = build_section(sections[name], value, f"{where}: {name}")
+    return out
+
+
+def replaced_sections(obj: Any, sections: dict[str, type], changes: dict[str, dict[str, Any]],
+                      where: str) -> dict[str, Any]:
+    """``obj`` (a sectioned dataclass) as a dict, with ``changes`` applied section by section."""
+    data = dataclasses.asdict(obj)
+    for name, values in changes.items():
+        if name not in sections:
+            raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(sections)})")
+        data[name].update(values)
+    return data
 
 
 def build_section(cls: type, data: Any, where: str, base: Any = None) -> Any:

@@ -18,11 +18,11 @@ them like every other section (``mushroom_harvest.config.build_section``).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config import ConfigError, _field, build_section
+from ..config import ConfigError, build_sections, replaced_sections
+from ..config import param as _field
 
 
 @dataclass(frozen=True)
@@ -142,27 +142,13 @@ class PerceptionConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "perception") -> PerceptionConfig:
         """Validated configuration; ConfigError (one line) on the first problem."""
-        if data is None:
-            return cls()
-        if not isinstance(data, dict):
-            raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
-        sections = {}
-        for name, value in data.items():
-            if name not in _SECTIONS:
-                raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(_SECTIONS)})")
-            sections[name] = build_section(_SECTIONS[name], value, f"{where}: {name}")
-        out = cls(**sections)
+        out = cls(**build_sections(_SECTIONS, data, where))
         out.check(where)
         return out
 
     def replace(self, **sections: dict[str, Any]) -> PerceptionConfig:
         """A validated copy with some fields changed: ``cfg.replace(scan={"views": 4})``."""
-        data = dataclasses.asdict(self)
-        for name, values in sections.items():
-            if name not in _SECTIONS:
-                raise ConfigError(f"perception: unknown section '{name}' (allowed: {', '.join(_SECTIONS)})")
-            data[name].update(values)
-        return PerceptionConfig.from_dict(data)
+        return PerceptionConfig.from_dict(replaced_sections(self, _SECTIONS, sections, "perception"))
 
     def check(self, where: str = "perception") -> None:
         """Cross-field rules a single range cannot say."""
