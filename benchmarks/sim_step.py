@@ -41,18 +41,20 @@ def _time(fn, n: int) -> float:  # type: ignore[no-untyped-def]
     return float(np.median(per))
 
 
-def _gripped(scene) -> BedSim:  # type: ignore[no-untyped-def]
+def _gripped(scene) -> tuple[BedSim, int]:  # type: ignore[no-untyped-def]
     sim = BedSim(scene, Config())
     spec = min(sim.mushrooms, key=lambda m: np.linalg.norm(m.spec.position[:2])).spec
-    sim.add_gripper(top_down(spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2))
-    sim.gripper.close(3.0)  # type: ignore[union-attr]
-    sim.settle(0.3)
-    return sim
+    sim.add_gripper(top_down(spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2),
+                    opening_m=spec.cap_diameter + 0.01)
+    sim.gripper.close(2.0)  # type: ignore[union-attr]
+    sim.settle(0.5)
+    if sim.grip_forces(spec.id).sum() < 1.5:
+        raise RuntimeError("the gripper did not close on the cap")
+    return sim, spec.id
 
 
 def measure(scene, label: str) -> dict[str, float]:  # type: ignore[no-untyped-def]
-    sim = _gripped(scene)
-    target = sim.mushrooms[0].spec.id
+    sim, target = _gripped(scene)
     out: dict[str, float] = {"mushrooms": len(scene.mushrooms)}
     out["engine_step_us"] = _time(sim.world.p.stepSimulation, 2000)
     out["bedsim_step_us"] = _time(sim.step_physics, 2000)
@@ -64,17 +66,16 @@ def measure(scene, label: str) -> dict[str, float]:  # type: ignore[no-untyped-d
     out["control_step_us"] = _time(control, 200)
     out["physics_steps_per_s"] = 1e6 / out["bedsim_step_us"]
     out["real_time_factor"] = Config().sim.physics_dt_s * out["physics_steps_per_s"]
-    states = []
-    out["save_us"] = _time(lambda: states.append(sim.save()), 200)
-    state = states[-1]
+    out["save_us"] = _time(lambda: sim.discard(sim.save()), 200)  # save (+ freeing it, ~us)
+    state = sim.save()
     out["restore_us"] = _time(lambda: sim.restore(state), 2000)
-    for s in states:
-        sim.discard(s)
+    sim.discard(state)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "s.bullet")
         out["save_file_us"] = _time(lambda: sim.world.save_bullet(path), 100)
         out["restore_file_us"] = _time(lambda: sim.world.restore_bullet(path), 100)
     out["stress_check_overhead"] = out["bedsim_step_us"] / out["engine_step_us"]
+    out["target_still_attached"] = float(sim.mushrooms[[m.spec.id for m in sim.mushrooms].index(target)].attached)
     sim.close()
     print(f"{label}: " + ", ".join(f"{k} {v:.3g}" for k, v in out.items()))
     return out

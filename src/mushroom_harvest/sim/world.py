@@ -190,7 +190,9 @@ class BedSim:
         for m, attached, lock_q in zip(self.mushrooms, state.attached, state.lock_q, strict=True):
             if attached and not m.attached:
                 m.reattach()
-            elif not attached:
+            elif not attached and (m.attached or not np.array_equal(m.lock_q, lock_q)):
+                # (re-)detaching costs ~1 ms of motor commands; skip it when the engine already
+                # has this mushroom detached and locked where the state wants it
                 m.detach(lock_q)
         self.detach_time_s = list(state.detach_time_s)
         self.failures = list(state.failures) if state.failures else [None] * len(self.mushrooms)
