@@ -70,9 +70,10 @@ def test_twist_is_bounded_in_speed_and_acceleration() -> None:
             dz.append(u.gripper.target.position[2] - before)
         speeds = np.array(dz) / cfg.sim.control_dt_s
         accel_step = cfg.mppi.max_linear_accel_m_s2 * cfg.sim.control_dt_s
-        assert np.all(np.diff(np.r_[0.0, speeds]) <= accel_step + 1e-9)  # acceleration bound
-        assert speeds.max() == pytest.approx(cfg.mppi.max_linear_speed_m_s)  # speed bound
-        assert u.gripper.target.position[2] - z0 == pytest.approx(np.sum(dz))
+        assert np.all(np.abs(np.diff(np.r_[0.0, speeds])) <= accel_step + 1e-9)  # acceleration bound
+        assert speeds[0] == pytest.approx(accel_step)  # it did accelerate at the bound ...
+        assert speeds.max() == pytest.approx(cfg.mppi.max_linear_speed_m_s)  # ... up to the speed bound
+        assert u.gripper.target.position[2] - z0 == pytest.approx(0.5 * accel_step * 10 * 0.01 * 11 + 0.1 * 0.05)
     finally:
         u.close()
 
@@ -136,6 +137,13 @@ def test_waypoints_keep_the_path_within_2mm_and_2deg() -> None:
     assert len(line) == 2
 
 
+def test_a_cap_wider_than_the_gripper_is_refused() -> None:
+    from mushroom_harvest.config import ConfigError
+
+    with pytest.raises(ConfigError, match="does not fit the gripper"):
+        UprootSim(single_mushroom_scene(cap_diameter=0.075, cap_height=0.03, stem_diameter=0.02), 0, Config())
+
+
 def test_initial_plan_holds_still_at_the_start_grip() -> None:
     cfg = Config()
     plan = initial_plan(cfg)
@@ -160,4 +168,6 @@ def test_reduced_ab_test_pull_at_high_friction_bend_at_low() -> None:
     assert b.motion == "bend", b.stress_at_detach
     assert a.peak_grip_force_N <= limit and b.peak_grip_force_N <= limit
     assert b.tilt_at_detach_deg > a.tilt_at_detach_deg
-    assert a.waypoints[0].label == "contact" and "detach" in [w.label for w in b.waypoints]
+    for r in (a, b):  # the detach waypoint is the first logged pose after the failure
+        det = next(w for w in r.waypoints if w.label == "detach")
+        assert 0.0 <= det.t - r.detach_time_s < Config().sim.control_dt_s

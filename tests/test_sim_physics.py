@@ -59,8 +59,9 @@ def test_axial_pull_fails_at_sy_times_a_in_the_crossing_control_step() -> None:
     vm = _independent_von_mises(np.c_[r.response, np.zeros((len(r.response), 2))], spec, cfg)
     crossing = int(np.argmax(vm > cfg.mushroom.yield_stress_Pa))
     assert vm[crossing] > cfg.mushroom.yield_stress_Pa
-    steps = round(cfg.sim.control_dt_s / cfg.sim.physics_dt_s)
-    assert crossing // steps == r.detach_index // steps
+    # the root is checked after every physics step, so it fails in that very step (and so in
+    # that control step)
+    assert crossing == r.detach_index
     assert np.all(vm[:crossing] <= cfg.mushroom.yield_stress_Pa)
 
 
@@ -94,8 +95,11 @@ def _gripped(friction: float, force_N: float) -> tuple[BedSim, Pose]:
 def test_gripper_squeezes_with_the_commanded_force(force_N: float) -> None:
     sim, _ = _gripped(0.3, force_N)
     with sim:
-        forces = np.array([sim.grip_forces(0).sum() for _ in range(10) if sim.step_control()])
-        assert forces.mean() == pytest.approx(force_N, rel=0.10)
+        forces = []
+        for _ in range(10):
+            sim.step_control()
+            forces.append(sim.grip_forces(0).sum())
+        assert np.mean(forces) == pytest.approx(force_N, rel=0.10)
 
 
 @pytest.mark.parametrize(("friction", "detaches"), [(0.3, False), (1.0, True)])
@@ -114,6 +118,36 @@ def test_ab_window_pure_vertical_pull_at_safe_force(friction: float, detaches: b
         else:
             assert g.pose().position[2] - grasp.position[2] > 0.02  # the hand went up ...
             assert m.apex()[2] - apex0[2] < 0.002  # ... and the cap stayed
+
+
+def test_scalar_von_mises_equals_the_model() -> None:
+    """The per-step scalar stress of SimMushroom is eq. 2 of mushroom/model.py."""
+    with BedSim(single_mushroom_scene(), Config().replace(sim={"gravity_m_s2": 0.0})) as sim:
+        m = sim.mushrooms[0]
+        for q in ([0.001, 0.05, -0.03, 0.1], [-0.002, 0.0, 0.08, -0.2], [0.0005, -0.01, 0.0, 0.0]):
+            for j, v in enumerate(q):
+                m.body.reset_joint(j, v)
+            w = m.root_wrench()
+            assert m.von_mises() == pytest.approx(float(root_stress(w.axial_N, w.bending_Nm, w.torque_Nm,
+                                                                    m.spec.stem_diameter)[3]), rel=1e-12)
+
+
+def test_restore_of_a_detached_state_matches_a_full_re_detach() -> None:
+    """Restoring a state where the mushroom is already detached skips re-detaching it; that
+    must give the same trajectory as detaching it afresh."""
+    runs = []
+    for force_full in (False, True):
+        sim, _ = _gripped(1.0, 3.0)
+        with sim:
+            _trajectory(sim, 60)
+            assert not sim.mushrooms[0].attached
+            state = sim.save()
+            _trajectory(sim, 10)
+            if force_full:
+                sim.mushrooms[0].reattach()  # so that the restore must detach it again
+            sim.restore(state)
+            runs.append(_trajectory(sim, 30))
+    assert np.abs(runs[0] - runs[1]).max() < 1e-9
 
 
 def _trajectory(sim: BedSim, n: int) -> np.ndarray:

@@ -132,6 +132,7 @@ def demo_cmd(out: str, samples: int | None) -> None:
 
 
 from .planning.commands import abtest_cmd, plan_cmd  # noqa: E402
+from .planning.uproot import WorkerError  # noqa: E402
 from .sysid.commands import sysid_cmd  # noqa: E402
 
 cli.add_command(sysid_cmd)
@@ -150,6 +151,9 @@ def main() -> None:
     except ConfigError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
+    except WorkerError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         sys.exit(130)

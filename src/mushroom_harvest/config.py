@@ -8,10 +8,10 @@ out-of-range values (zero, negative, NaN where those make no sense) with a singl
 
 YAML layout (every key optional, the defaults fill the rest)::
 
-    mushroom: {young_modulus_Pa: 3.0e4, yield_stress_Pa: 8.0e3, ...}
+    mushroom: {young_modulus_Pa: 1.0e5, yield_stress_Pa: 8.0e3, ...}
     gripper:  {max_opening_m: 0.08, ...}
     sim:      {physics_dt_s: 0.001, control_dt_s: 0.01, ...}
-    cost:     {w_dist: 8.0, w_goal: 12.0, w_force: 0.005, w_stress: 1.0e-4, ...}
+    cost:     {w_dist: 8.0, w_goal: 12.0, w_force: 5.0, w_stress: 1.0e-4, ...}
     mppi:     {samples: 60, horizon: 20, ...}
 
 Run ``mushroom-harvest config show`` to print every key with its meaning.
@@ -204,7 +204,12 @@ class Config:
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "config") -> Config:
         """Build a validated configuration; raise ConfigError (one line) on the first problem."""
-        return cls(**build_sections(_SECTIONS, data, where))
+        cfg = cls(**build_sections(_SECTIONS, data, where))
+        ratio = cfg.sim.control_dt_s / cfg.sim.physics_dt_s
+        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(f"{where}: sim.control_dt_s = {cfg.sim.control_dt_s}: must be a whole multiple of "
+                              f"sim.physics_dt_s = {cfg.sim.physics_dt_s}")
+        return cfg
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

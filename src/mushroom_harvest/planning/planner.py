@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..mushroom.model import classify_motion
 from ..scene import Scene
 from .mppi import MPPI, MppiSettings
@@ -76,6 +76,8 @@ class PlanResult:
     yield_stress_Pa: float
     f_safe_N: float
     reached_goal: bool
+    updates: int
+    bed_apex_z: float  # the target's apex height in the bed, the reference of every "lift"
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -86,7 +88,7 @@ class PlanResult:
             "planning_wall_s": self.planning_wall_s, "sim_time_s": self.sim_time_s,
             "real_time_factor": self.sim_time_s / self.planning_wall_s if self.planning_wall_s > 0 else None,
             "samples": self.samples, "horizon": self.horizon, "seed": self.seed, "cap_friction": self.friction,
-            "workers": self.workers, "timing_s": self.timing,
+            "workers": self.workers, "updates": self.updates, "timing_s": self.timing,
             "waypoints": [w.as_dict() for w in self.waypoints],
         }
 
@@ -100,7 +102,18 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
     nworkers = resolve_workers(workers)
     sub = planning_scene(scene, target_id)
     master = UprootSim(sub, target_id, cfg)
+    try:
+        return _plan(master, sub, target_id, cfg, seed, nworkers, progress, video_every, run_full, camera, wall0)
+    finally:
+        master.close()
+
+
+def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
+          progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float) -> PlanResult:
     master.close_on_cap(cfg.mppi.initial_grip_N)
+    if not master.mushroom.attached:
+        raise ConfigError(f"mushroom {target_id} came free while the gripper closed on it "
+                          f"({cfg.mppi.initial_grip_N} N): check its material values")
     t_start = master.sim.time_s
     pool = WorkerPool(sub, target_id, cfg, nworkers) if nworkers > 1 else None
     env = UprootEnv(master, pool)
@@ -149,8 +162,8 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
     fail = master.sim.failures[master.index]
     detach_t = None if fail is None else fail.time_s - t_start
     keep: dict[int, str] = {0: "contact"}
-    if detach_t is not None:
-        keep[int(np.searchsorted(np.asarray(log.t_s), detach_t - 1e-9))] = "detach"
+    if detach_t is not None:  # the first logged pose after the failing physics step
+        keep[int(np.argmax(qa[:, Q["attached"]] < 0.5))] = "detach"
     tcp = qa[:, 0:3]
     quats = qa[:, Q["qx"]:Q["qw"] + 1]
     waypoints = extract_waypoints(np.asarray(log.t_s), tcp, quats, keep)
@@ -160,7 +173,7 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
     times = env.times
     timing = {"total": wall, "rollouts": times.rollout_s, "stepping": times.stepping_s,
               "state_sync": times.sync_s, "inter_process": times.ipc_s, "cost": times.cost_s,
-              "planner_arithmetic": planner_s, "updates": float(times.updates)}
+              "planner": planner_s}
     out = PlanResult(
         detached=fail is not None, detach_time_s=detach_t,
         tilt_at_detach_deg=None if fail is None else fail.tilt_deg,
@@ -170,8 +183,7 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
         horizon=cfg.mppi.horizon, seed=seed, friction=master.mushroom.material.cap_lateral_friction,
         workers=nworkers, waypoints=waypoints, timing=timing, log=log, terms=terms,
         yield_stress_Pa=master.mushroom.material.yield_stress_Pa, f_safe_N=cfg.gripper.f_safe_N,
-        reached_goal=reached)
-    master.close()
+        reached_goal=reached, updates=times.updates, bed_apex_z=float(master.mushroom.spec.apex[2]))
     return out
 
 

@@ -29,7 +29,6 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
 from __future__ import annotations
 
 import contextlib
-import math
 import multiprocessing as mp
 import os
 import time
@@ -91,12 +90,12 @@ class UprootSim:
         spec = self.mushroom.spec
         yaw = float(Rotation.from_quat(spec.orientation).as_euler("xyz")[2])
         self.grasp = top_down(grip_point(spec), yaw)
-        self.gripper = self.sim.add_gripper(self.grasp, opening_m=min(spec.cap_diameter + 0.01,
-                                                                      cfg.gripper.max_opening_m))
+        if spec.cap_diameter + 0.01 > cfg.gripper.max_opening_m:
+            raise ConfigError(f"mushroom {target_id}: cap_diameter = {spec.cap_diameter} m does not fit the "
+                              f"gripper's {cfg.gripper.max_opening_m} m opening with 1 cm to spare")
+        self.gripper = self.sim.add_gripper(self.grasp, opening_m=spec.cap_diameter + 0.01)
         self.index = self.sim.mushrooms.index(self.mushroom)
-        self.cap0 = grip_point(spec)
-        self.goal = self.cap0 + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
-        self.apex0_z = float(spec.apex[2])
+        self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
         self.twist = np.zeros(6)
         self._grip_height = spec.stem_height + margin_height(spec.cap_height) / 2.0
         dt = cfg.sim.control_dt_s
@@ -258,12 +257,17 @@ class WorkerPool:
         self.conns: list[Connection] = []
         self.executed: list[np.ndarray] = []
         self.expected: np.ndarray | None = None
-        for _ in range(workers):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child, scene, target_id, cfg), daemon=True)
-            proc.start()
-            self.procs.append(proc)
-            self.conns.append(parent)
+        try:
+            for _ in range(workers):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker_main, args=(child, scene, target_id, cfg), daemon=True)
+                proc.start()
+                child.close()  # the worker holds its end; ours would keep the pipe open
+                self.procs.append(proc)
+                self.conns.append(parent)
+        except BaseException:
+            self.close()
+            raise
 
     def record(self, action: np.ndarray, quantities: np.ndarray) -> None:
         """The master executed ``action`` and arrived at ``quantities``."""
@@ -301,6 +305,8 @@ class WorkerPool:
             sync.append(t_sync)
             busy.append(t_roll)
         wall = time.perf_counter() - t0
+        # The slowest worker bounds the batch; ipc_s is what the wall time leaves beside the
+        # largest sync and busy times (an estimate: the two maxima may be different workers).
         return np.concatenate(parts), {"sync_s": max(sync), "worker_busy_s": max(busy),
                                        "ipc_s": max(0.0, wall - max(sync) - max(busy))}
 
@@ -312,6 +318,9 @@ class WorkerPool:
             proc.join(timeout=5)
             if proc.is_alive():
                 proc.terminate()
+                proc.join(timeout=5)
+        for conn in self.conns:
+            conn.close()
 
 
 # ----------------------------------------------------------------------------- the RolloutEnv
@@ -383,9 +392,3 @@ def initial_plan(cfg: Config) -> np.ndarray:
     plan = np.zeros((cfg.mppi.horizon, 7))
     plan[:, 6] = cfg.mppi.initial_grip_N / cfg.gripper.f_safe_N
     return plan
-
-
-def angle_between_deg(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Rotation angle between two quaternions [x, y, z, w] (deg)."""
-    d = abs(float(np.dot(q1, q2)) / (np.linalg.norm(q1) * np.linalg.norm(q2)))
-    return math.degrees(2.0 * math.acos(min(1.0, d)))

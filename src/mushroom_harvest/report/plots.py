@@ -74,7 +74,7 @@ def plot_plan(result, path: Path) -> Path:  # type: ignore[no-untyped-def]
     axes[2].axhline(result.f_safe_N, color="r", ls="--", label="f_safe")
     axes[2].set_ylabel("force (N)")
     axes[3].plot(t, q[:, Q["tilt_deg"]], label="tilt (deg)")
-    axes[3].plot(t, (q[:, Q["apex_z"]] - q[0, Q["apex_z"]]) * 1e3, label="apex lift (mm)")
+    axes[3].plot(t, (q[:, Q["apex_z"]] - result.bed_apex_z) * 1e3, label="apex lift above the bed pose (mm)")
     axes[3].set_xlabel("master time (s)")
     if result.detach_time_s is not None:
         for ax in axes:
