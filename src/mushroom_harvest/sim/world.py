@@ -44,7 +44,6 @@ class SimState:
     bullet_id: int
     time_s: float
     attached: tuple[bool, ...]
-    detach_time_s: tuple[float | None, ...]
     lock_q: tuple[np.ndarray, ...]
     failures: tuple[FailureRecord | None, ...] = ()
     gripper: tuple[Pose, float, float] | None = None
@@ -70,7 +69,6 @@ class BedSim:
         self.mushrooms: list[SimMushroom] = [
             SimMushroom(self.world, spec, spec.material_config(self.cfg.mushroom), self.cfg.sim)
             for spec in scene.mushrooms]
-        self.detach_time_s: list[float | None] = [None] * len(self.mushrooms)
         self.failures: list[FailureRecord | None] = [None] * len(self.mushrooms)
         self.gripper: Gripper | None = None
         self._steps_per_control = max(1, round(self.cfg.sim.control_dt_s / self.cfg.sim.physics_dt_s))
@@ -97,6 +95,11 @@ class BedSim:
         raise KeyError(f"no mushroom with id {mushroom_id}")
 
     @property
+    def detach_time_s(self) -> list[float | None]:
+        """When each mushroom's root failed (s, simulation clock), None while attached."""
+        return [None if f is None else f.time_s for f in self.failures]
+
+    @property
     def time_s(self) -> float:
         return self.world.time_s
 
@@ -121,7 +124,6 @@ class BedSim:
                 self.failures[i] = FailureRecord(self.world.time_s, float(axial), float(bending), float(torsion),
                                                  float(vm), m.tilt_deg(), float(m.apex()[2] - m.spec.apex[2]))
                 m.detach()
-                self.detach_time_s[i] = self.world.time_s
                 freed.append(m.spec.id)
         return stress, freed
 
@@ -174,7 +176,7 @@ class BedSim:
         g = self.gripper
         return SimState(
             bullet_id=bullet_id, time_s=self.world.time_s,
-            attached=tuple(m.attached for m in self.mushrooms), detach_time_s=tuple(self.detach_time_s),
+            attached=tuple(m.attached for m in self.mushrooms),
             lock_q=tuple(m.lock_q.copy() for m in self.mushrooms), failures=tuple(self.failures),
             gripper=None if g is None else (g.target, g.grip_force_N, g.finger_target_m))
 
@@ -194,7 +196,6 @@ class BedSim:
                 # (re-)detaching costs ~1 ms of motor commands; skip it when the engine already
                 # has this mushroom detached and locked where the state wants it
                 m.detach(lock_q)
-        self.detach_time_s = list(state.detach_time_s)
         self.failures = list(state.failures) if state.failures else [None] * len(self.mushrooms)
         if self.gripper is not None and state.gripper is not None:
             self.gripper.resync(*state.gripper)
