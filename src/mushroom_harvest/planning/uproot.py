@@ -292,8 +292,12 @@ class WorkerPool:
         t0 = time.perf_counter()
         chunks = np.array_split(np.arange(len(actions)), len(self.conns))
         executed = np.asarray(self.executed)
-        for conn, idx in zip(self.conns, chunks, strict=True):
-            conn.send((executed, self.expected, actions[idx]))
+        for i, (conn, idx) in enumerate(zip(self.conns, chunks, strict=True)):
+            try:
+                conn.send((executed, self.expected, actions[idx]))
+            except (BrokenPipeError, OSError):
+                self.procs[i].join(timeout=1)
+                raise WorkerError(f"rollout worker {i} died (exit code {self.procs[i].exitcode})") from None
         self.executed = []
         parts, busy, sync = [], [], []
         for i in range(len(self.conns)):
