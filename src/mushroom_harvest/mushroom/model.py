@@ -12,8 +12,8 @@ Our reading of the bending term. Eq. 1 prints ``K_bend = G A / L * L^2`` and the
 *transversal* stiffness "given the relatively short length of the stem": the shear stiffness of a
 short rod, ``k_shear = G A / L`` (N/m), acting on the tip's sideways displacement ``L theta``
 through the lever ``L``. As a rotational stiffness about the root that is
-``M / theta = (G A / L) L^2 = G A L`` (N m/rad). Euler-Bernoulli ``E I / L`` would be ~40x
-softer for a harvest-size stem and could not hold the mushroom up at the scaled E. The paper then
+``M / theta = (G A / L) L^2 = G A L`` (N m/rad). That exceeds Euler-Bernoulli's ``E I / L`` by
+``16 L^2 / (2 (1 + nu) d^2)``, ~6x when the rod is as long as the stem is thick. The paper then
 softens bending to 1/5 (``bend_anisotropy``; McGarry & Burton 1994: the stipe is ~5x stiffer
 along its axis than across).
 
