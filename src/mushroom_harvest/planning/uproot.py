@@ -58,9 +58,14 @@ QUANTITY_NAMES: tuple[str, ...] = (
 Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
 
 
+def grip_height(spec) -> float:  # type: ignore[no-untyped-def]
+    """How far up the stem axis the fingers hold a cap: the middle of its margin band (m)."""
+    return spec.stem_height + margin_height(spec.cap_height) / 2.0
+
+
 def grip_point(spec) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Where the fingers hold a cap: the middle of its margin band, on the stem axis."""
-    return spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2.0
+    """Where the fingers hold a cap in its bed pose, world frame."""
+    return np.asarray(spec.position) + spec.axis * grip_height(spec)
 
 
 def planning_scene(scene: Scene, target_id: int, radius_m: float = 0.06) -> Scene:
@@ -89,15 +94,14 @@ class UprootSim:
         self.mushroom: SimMushroom = self.sim.mushroom(target_id)
         spec = self.mushroom.spec
         yaw = float(Rotation.from_quat(spec.orientation).as_euler("xyz")[2])
-        self.grasp = top_down(grip_point(spec), yaw)
+        grasp = top_down(grip_point(spec), yaw)
         if spec.cap_diameter + 0.01 > cfg.gripper.max_opening_m:
             raise ConfigError(f"mushroom {target_id}: cap_diameter = {spec.cap_diameter} m does not fit the "
                               f"gripper's {cfg.gripper.max_opening_m} m opening with 1 cm to spare")
-        self.gripper = self.sim.add_gripper(self.grasp, opening_m=spec.cap_diameter + 0.01)
+        self.gripper = self.sim.add_gripper(grasp, opening_m=spec.cap_diameter + 0.01)
         self.index = self.sim.mushrooms.index(self.mushroom)
         self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
         self.twist = np.zeros(6)
-        self._grip_height = spec.stem_height + margin_height(spec.cap_height) / 2.0
         dt = cfg.sim.control_dt_s
         self._dv = np.array([cfg.mppi.max_linear_accel_m_s2] * 3 + [cfg.mppi.max_angular_accel_rad_s2] * 3) * dt
         self._vmax = np.array([cfg.mppi.max_linear_speed_m_s] * 3 + [cfg.mppi.max_angular_speed_rad_s] * 3)
@@ -141,7 +145,7 @@ class UprootSim:
         out = np.zeros(len(QUANTITY_NAMES))
         hand = g.pose()
         out[0:3] = tcp_of(hand)
-        out[3:6] = m.point_on_axis(self._grip_height)
+        out[3:6] = m.point_on_axis(grip_height(m.spec))
         out[Q["grip_N"]] = float(self.sim.grip_forces(self.target_id).sum())
         if m.attached:
             w = m.root_wrench()
