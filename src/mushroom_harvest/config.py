@@ -115,6 +115,8 @@ class GripperConfig:
         20.0, "force limit of each finger motor: head-room above f_safe (Franka: 70 N) (N)", 0.0, 500.0)
     finger_speed_m_s: float = _field(0.05, "finger closing speed (m/s)", 0.0, 1.0)
     flange_max_force_N: float = _field(2000.0, "force limit of the flange constraint (N)", 0.0, 1e6)
+    mount_max_force_N: float = _field(5000.0, "force limit of the constraint that mounts the hand on an arm (N)",
+                                      0.0, 1e6)
     f_safe_N: float = _field(3.0, "safe total grip force on a cap; above it the cap bruises (N)", 0.0, 100.0)
 
 
@@ -187,8 +189,49 @@ class MppiConfig:
     workers: int = _field(0, "rollout worker processes; 0 = one per CPU core", -1, 256)
 
 
+@dataclass(frozen=True)
+class HarvestConfig:
+    """The harvesting loop (Algorithm 1): the "real world" cell, the arm's motions and the loop's rules.
+
+    The real world's mushrooms carry *true* material values drawn uniformly around the configured
+    (identified) ones; the planner only ever sees the configured values."""
+
+    stiffness_spread: float = _field(0.2, "true E of each mushroom: configured E x U(1 - s, 1 + s)", 0.0, 0.9,
+                                     lo_open=False)
+    yield_spread: float = _field(0.2, "true S_y of each mushroom: configured S_y x U(1 - s, 1 + s)", 0.0, 0.9,
+                                 lo_open=False)
+    friction_spread: float = _field(0.05, "true cap friction: configured value + U(-s, s)", 0.0, 1.0,
+                                    lo_open=False)
+    plan_yield_factor: float = _field(
+        1.5, "robust planning: the master's S_y is the configured one times this, so that a plan tears out the "
+             "strongest, softest root of the spread: (1 + yield_spread) / (1 - stiffness_spread) = 1.5", 0.0, 10.0)
+    arm_base_x_m: float = _field(-0.55, "Panda base position beside the bed, x (bed centre at 0) (m)", -3.0, 3.0)
+    arm_base_y_m: float = _field(0.0, "Panda base position, y (m)", -3.0, 3.0)
+    arm_base_z_m: float = _field(0.0, "Panda base height (the casing surface is at the bed's casing_height) (m)",
+                                 -2.0, 2.0)
+    speed_fraction: float = _field(0.5, "free-space moves: fraction of the Panda's joint velocity limits",
+                                   0.0, 1.0)
+    accel_fraction: float = _field(0.3, "free-space moves: fraction of the Panda's joint acceleration limits",
+                                   0.0, 1.0)
+    approach_height_m: float = _field(0.06, "pre-grasp pose: TCP this far above the grasp (m)", 0.0, 0.5)
+    cartesian_speed_m_s: float = _field(0.05, "TCP speed of the straight descent and lift (m/s)", 0.0, 1.0)
+    lift_clear_m: float = _field(0.08, "after the plan, lift the TCP to this height above the casing (m)",
+                                 0.0, 0.5)
+    drop_x_m: float = _field(-0.25, "drop-off point (a bin beside the bed), x (m)", -3.0, 3.0)
+    drop_y_m: float = _field(-0.30, "drop-off point, y (m)", -3.0, 3.0)
+    drop_z_m: float = _field(0.20, "TCP height at the drop-off (m)", 0.0, 2.0)
+    rrt_time_s: float = _field(3.0, "time budget of one RRT-Connect query (s)", 0.0, 600.0)
+    collision_margin_m: float = _field(0.005, "clearance the free-space motions keep from obstacles (m)", 0.0, 0.1,
+                                       lo_open=False)
+    max_attempts: int = _field(2, "attempts at one mushroom before it is skipped", 0, 100)
+    max_picks: int = _field(40, "attempt limit of the whole loop", 0, 10000)
+    disturbed_mm: float = _field(2.0, "a neighbour whose apex moved more than this was disturbed (mm)", 0.0, 100.0)
+    detector: str = _field("analytic", "grasp detector", choices=("analytic", "vgn"))
+    scan_views: int = _field(6, "camera poses per scan", 0, 100)
+
+
 _SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,
-                              "cost": CostConfig, "mppi": MppiConfig}
+                              "cost": CostConfig, "mppi": MppiConfig, "harvest": HarvestConfig}
 
 
 @dataclass(frozen=True)
@@ -200,6 +243,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     mppi: MppiConfig = field(default_factory=MppiConfig)
+    harvest: HarvestConfig = field(default_factory=HarvestConfig)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "config") -> Config:

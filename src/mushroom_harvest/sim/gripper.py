@@ -48,8 +48,14 @@ def tcp_of(flange: Pose) -> np.ndarray:
 class Gripper:
     """The floating hand, moved through a fixed constraint at its flange."""
 
-    def __init__(self, world: World, cfg: GripperConfig, pose: Pose, opening_m: float | None = None) -> None:
+    def __init__(self, world: World, cfg: GripperConfig, pose: Pose, opening_m: float | None = None,
+                 mount: tuple[Body, int] | None = None) -> None:
+        """``mount`` = (arm body, link): fix the flange to that link's frame (an arm's hand flange)
+        instead of to a world target; such a hand moves only with its arm."""
         self.world, self.cfg = world, cfg
+        self.mount = mount
+        if mount is not None:
+            pose = mount[0].link_pose(mount[1])
         self.body = self._build(pose)
         opening = cfg.max_opening_m if opening_m is None else opening_m
         for j in FINGERS:
@@ -59,8 +65,17 @@ class Gripper:
         # motors would let a gripped cap slide sideways for free.
         self.coupling = world.gear_constraint(self.body, LEFT, RIGHT, ratio=-1.0, max_force_N=100.0)
         self.target = pose
-        self.flange = world.fixed_constraint(self.body, -1, None, -1, Pose.of((0, 0, 0)), pose,
-                                             max_force_N=cfg.flange_max_force_N)
+        if mount is None:
+            self.flange = world.fixed_constraint(self.body, -1, None, -1, Pose.of((0, 0, 0)), pose,
+                                                 max_force_N=cfg.flange_max_force_N)
+        else:
+            arm, link = mount
+            # PyBullet places a constraint's frame relative to the link's centre of mass: the link
+            # frame itself, seen from there, is the inverse of the link's inertial offset
+            info = world.p.getDynamicsInfo(arm.uid, link)
+            pos, orn = world.p.invertTransform(info[3], info[4])
+            self.flange = world.fixed_constraint(self.body, -1, arm, link, Pose.of((0, 0, 0)), Pose.of(pos, orn),
+                                                 max_force_N=cfg.mount_max_force_N)
         self.grip_force_N = 0.0
         self.finger_target_m = opening / 2.0
         self._command_fingers()
@@ -97,6 +112,8 @@ class Gripper:
     # -- commands
     def move_to(self, pose: Pose) -> None:
         """Set the flange target; the constraint pulls the hand there."""
+        if self.mount is not None:
+            raise RuntimeError("a hand mounted on an arm moves with the arm, not by a flange target")
         self.target = pose
         self.flange.move_child_frame(pose)
 
@@ -120,7 +137,8 @@ class Gripper:
     def resync(self, target: Pose, grip_force_N: float, finger_target_m: float) -> None:
         """Re-apply Python-side commands after a state restore."""
         self.target, self.grip_force_N, self.finger_target_m = target, grip_force_N, finger_target_m
-        self.flange.move_child_frame(target)
+        if self.mount is None:
+            self.flange.move_child_frame(target)
         self._command_fingers()
 
     # -- readings

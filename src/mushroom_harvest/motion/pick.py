@@ -1,0 +1,240 @@
+"""One pick as an arm trajectory (Algorithm 1 line 9): from the uprooting plan's waypoints to timed
+joint segments the real arm can follow.
+
+    approach  RRT-Connect from where the arm is to the pre-grasp pose (``approach_height_m`` above
+              the planned grasp, hand open to the plan's width), around the casing and every
+              estimated mushroom
+    descend   straight down onto the cap (Cartesian, IK every millimetre), neighbours checked
+    close     squeeze with the plan's initial grip and let it settle, as the master did
+    uproot    the plan's waypoints interpolated (straight lines, slerp) at the plan's own times,
+              with the plan's grip-force profile
+    lift      straight up to ``lift_clear_m`` above the casing, holding the last grip
+    retreat   RRT-Connect to the drop-off pose above the bin, the mushroom in the hand
+    drop      open the hand and wait for the mushroom to fall
+    park      RRT-Connect back out of the camera's view for the next scan
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from ..config import Config
+from ..planning.waypoints import Waypoint
+from ..robot.panda import PARK_Q
+from ..scene import MushroomSpec
+from ..sim.gripper import top_down
+from .model import ArmModel, UnreachableError
+from .rrt import plan_joint_path
+from .trajectory import Segment, check_limits, stretch_to_limits, time_dense_path, time_joint_path
+
+CARTESIAN_STEP_M = 0.001
+CARTESIAN_ACCEL_M_S2 = 0.5
+CLOSE_SETTLE_S = 0.3   # as the planner's master settles after closing (UprootSim.close_on_cap)
+DROP_WAIT_S = 0.6
+
+
+@dataclass(frozen=True)
+class UprootPlan:
+    """What the planner hands to motion: its waypoints, its grip profile, the grasp width."""
+
+    waypoints: Sequence[Waypoint]
+    grip_t_s: np.ndarray      # (n,) start time of each control step of the plan (s)
+    grip_N: np.ndarray        # (n,) total squeeze commanded in that step (N)
+    opening_m: float          # hand opening before closing on the cap
+    initial_grip_N: float
+    duration_s: float
+
+
+def interpolate_waypoints(waypoints: Sequence[Waypoint], t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """TCP positions (n, 3) and hand orientations (n, 4) along straight lines / slerp between waypoints."""
+    times = np.array([w.t for w in waypoints])
+    pos = np.array([w.position for w in waypoints])
+    t = np.clip(t, times[0], times[-1])
+    p = np.stack([np.interp(t, times, pos[:, k]) for k in range(3)], axis=1)
+    if len(waypoints) == 1:
+        return p, np.repeat(np.asarray(waypoints[0].orientation)[None], len(t), axis=0)
+    rot = Slerp(times, Rotation.from_quat([w.orientation for w in waypoints]))
+    return p, rot(t).as_quat()
+
+
+def blend(pos: np.ndarray, quat: np.ndarray, dt: float, accel_m_s2: float,
+          angular_accel_rad_s2: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Round the corners of a piecewise-linear timed path (parabolic blends): a moving average over
+    ``n`` samples, with the path held at rest before its start and after its end, bounds the
+    acceleration at every corner (the start and stop included) by ``dv / (n dt) <= accel_m_s2`` and
+    moves a corner by at most ``dv n dt / 8``. Returns the blended poses (len + n + 1 of them, at
+    rest at both ends) and ``n``; sample ``i`` of the result is the path ~``(i - n/2) dt`` in."""
+    rot0 = Rotation.from_quat(quat[0])
+    rotvec = (rot0.inv() * Rotation.from_quat(quat)).as_rotvec()   # small turns: averaging is fine
+
+    def jump(x: np.ndarray) -> float:
+        v = np.diff(x, axis=0) / dt
+        return float(np.linalg.norm(np.diff(np.vstack([np.zeros(3), v, np.zeros(3)]), axis=0), axis=1).max())
+
+    n = 2
+    if len(pos) > 1:
+        n = max(n, int(np.ceil(max(jump(pos) / accel_m_s2, jump(rotvec) / angular_accel_rad_s2) / dt)))
+    kernel = np.ones(n) / n
+
+    def smooth(x: np.ndarray) -> np.ndarray:
+        padded = np.vstack([np.repeat(x[:1], n, axis=0), x, np.repeat(x[-1:], n, axis=0)])
+        return np.stack([np.convolve(padded[:, k], kernel, mode="valid") for k in range(x.shape[1])], axis=1)
+
+    return smooth(pos), (rot0 * Rotation.from_rotvec(smooth(rotvec))).as_quat(), n
+
+
+MAX_IK_STEP_RAD = 0.2
+
+
+def polyline_distance(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Distance of each point (n, 3) to the polyline through ``vertices`` (m, 3)."""
+    if len(vertices) == 1:
+        return np.linalg.norm(points - vertices[0], axis=1)
+    a, b = vertices[:-1], vertices[1:]
+    ab = b - a
+    denom = np.maximum((ab * ab).sum(axis=1), 1e-18)
+    s = np.clip(((points[:, None, :] - a[None]) * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)
+    nearest = a[None] + s[..., None] * ab[None]
+    return np.linalg.norm(points[:, None, :] - nearest, axis=2).min(axis=1)
+
+
+def _no_jumps(path: np.ndarray, what: str) -> None:
+    """Dense IK samples must move every joint a little: a big step is a jump between IK branches."""
+    step = float(np.abs(np.diff(path, axis=0)).max()) if len(path) > 1 else 0.0
+    if step > MAX_IK_STEP_RAD:
+        raise UnreachableError(f"the {what}'s IK jumps {step:.2f} rad between neighbouring samples")
+
+
+def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.ndarray, orientation: np.ndarray,
+                   cfg: Config, opening_m: float | None, what: str) -> Segment:
+    """A straight TCP line at fixed orientation, IK-tracked from ``q0``, collision-checked and timed."""
+    length = float(np.linalg.norm(end - start))
+    n = max(2, int(np.ceil(length / CARTESIAN_STEP_M)) + 1)
+    qs = [q0]
+    for s in np.linspace(0.0, 1.0, n)[1:]:
+        qs.append(model.ik(start + s * (end - start), orientation, qs[-1]))
+    path = np.array(qs)
+    _no_jumps(path, what)
+    for q in path[:: max(1, n // 20)]:
+        hits = model.collisions(q, opening_m)
+        if hits:
+            raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
+    h = cfg.harvest
+    t, q, qd = time_dense_path(path, length, cfg.sim.physics_dt_s * 10, h.cartesian_speed_m_s, CARTESIAN_ACCEL_M_S2,
+                               h.speed_fraction, h.accel_fraction)
+    return Segment(what, t, q, qd)
+
+
+def free_move(model: ArmModel, start: np.ndarray, goal: np.ndarray, cfg: Config, name: str,
+              opening_m: float | None) -> Segment:
+    h = cfg.harvest
+    path = plan_joint_path(model, start, goal, h.rrt_time_s, opening_m)
+    t, q, qd = time_joint_path(path, cfg.sim.physics_dt_s * 10, h.speed_fraction, h.accel_fraction)
+    return Segment(name, t, q, qd, notes={"rrt_waypoints": float(len(path))})
+
+
+YAW_STEP_RAD = np.radians(15.0)
+
+
+def grasp_yaw(model: ArmModel, grasp_tcp: np.ndarray, yaw_rad: float, q_seed: np.ndarray, opening_m: float,
+              target_id: int, approach_height_m: float) -> float:
+    """The yaw of the top-down grasp the arm will use: the detector's ``yaw_rad`` if the hand fits
+    there (open hand at the grasp, clear of the other known mushrooms by the collision margin, IK
+    at the grasp and the pre-grasp), else the nearest yaw in 15 deg steps that does. Each yaw has
+    a twin ``yaw + pi`` (a parallel-jaw grasp is symmetric); of the two, the one with the most
+    margin to the joint limits (the Panda's last joint spans 5.93 rad, less than a turn). Raises
+    UnreachableError with the reason of the detector's own yaw when none fits."""
+    from ..robot.panda import LIMITS
+
+    model.ignored = {target_id}
+    first_reason = ""
+    for k in (0, 1, -1, 2, -2, 3, -3, 4, -4, 5, -5, 6):
+        best, best_margin = None, -np.inf
+        for twin in (0.0, np.pi):
+            yaw = float((yaw_rad + k * YAW_STEP_RAD + twin + np.pi) % (2 * np.pi) - np.pi)
+            orn = top_down(grasp_tcp, yaw).orientation
+            try:
+                q = model.ik(grasp_tcp, orn, q_seed, restarts=4)
+                model.ik(grasp_tcp + np.array([0.0, 0.0, approach_height_m]), orn, q, restarts=2)
+            except UnreachableError as exc:
+                first_reason = first_reason or str(exc)
+                continue
+            hits = model.collisions(q, opening_m)
+            if hits:
+                first_reason = first_reason or f"the open hand at the grasp would touch {', '.join(hits)}"
+                continue
+            margin = float(np.min(np.minimum(q - LIMITS.lower, LIMITS.upper - q)))
+            if margin > best_margin:
+                best, best_margin = yaw, margin
+        if best is not None:
+            model.ignored = set()
+            return best
+    model.ignored = set()
+    raise UnreachableError(f"no top-down grasp yaw fits: {first_reason}")
+
+
+def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: MushroomSpec,
+                  cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
+    """Every segment of one pick, from the arm's configuration ``q_now``; raises UnreachableError.
+    ``others``: the other estimated mushrooms (the lift clears their tops)."""
+    h = cfg.harvest
+    wp0 = plan.waypoints[0]
+    grasp_p, grasp_q = np.asarray(wp0.position), np.asarray(wp0.orientation)
+    pre_p = grasp_p + np.array([0.0, 0.0, h.approach_height_m])
+    model.ignored = set()
+    model.carry(None)
+    q_pre = model.ik(pre_p, grasp_q, q_now, restarts=4)
+    segments = [free_move(model, q_now, q_pre, cfg, "approach", plan.opening_m)]
+    segments[0].open_to_m = plan.opening_m
+    model.ignored = {target.id}
+    segments.append(cartesian_line(model, q_pre, pre_p, grasp_p, grasp_q, cfg, plan.opening_m, "descent"))
+    q_grasp = segments[-1].q[-1]
+    segments.append(Segment("close", np.array([0.0, 1e-3]), np.stack([q_grasp] * 2), np.zeros((2, 7)),
+                            grip_N=np.full(2, plan.initial_grip_N), hold_s=CLOSE_SETTLE_S))
+    # uproot: the plan's poses at its own control times
+    dt = float(np.median(np.diff(plan.grip_t_s))) if len(plan.grip_t_s) > 1 else cfg.sim.control_dt_s
+    t_plan = np.arange(0.0, plan.duration_s + 1e-9, dt)
+    lines, lines_q = interpolate_waypoints(plan.waypoints, t_plan)
+    pos, quat, n_blend = blend(lines, lines_q, dt, cfg.mppi.max_linear_accel_m_s2,
+                                cfg.mppi.max_angular_accel_rad_s2)
+    t = np.arange(len(pos)) * dt
+    qs = [q_grasp]
+    for p, o in zip(pos[1:], quat[1:], strict=True):
+        qs.append(model.ik(p, o, qs[-1]))
+    q_up = np.array(qs)
+    _no_jumps(q_up, "uproot")
+    t_up, qd_up, stretch = stretch_to_limits(t, q_up)
+    grip = np.interp(t - 0.5 * n_blend * dt, plan.grip_t_s, plan.grip_N)   # the blend lags by n/2 samples
+    corner_mm = float(polyline_distance(pos, np.array([w.position for w in plan.waypoints])).max() * 1e3)
+    segments.append(Segment("uproot", t_up, q_up, qd_up, grip_N=grip,
+                            notes={"time_stretch": stretch, "blend_s": n_blend * dt, "blend_offset_mm": corner_mm}))
+    # lift clear, then carry to the bin
+    end_p, end_q = pos[-1], quat[-1]
+    # high enough that the mushroom hanging from the fingers clears every other mushroom's top
+    hang = target.stem_height + target.cap_height
+    tops = [float(np.asarray(sp.apex)[2]) for sp in others]
+    lift_z = max(end_p[2], model.bed.casing_height + h.lift_clear_m, max(tops, default=0.0) + hang + 0.01)
+    lift_p = np.array([end_p[0], end_p[1], lift_z])
+    model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
+    model.ignored = {target.id}
+    segments.append(cartesian_line(model, q_up[-1], end_p, lift_p, end_q, cfg, None, "lift"))
+    model.carry(target)
+    segments[-1].grip_N = np.full(len(segments[-1].t), grip[-1])
+    yaw = float(Rotation.from_quat(end_q).as_euler("xyz")[2])
+    drop_tcp = np.array([h.drop_x_m, h.drop_y_m, model.bed.casing_height + h.drop_z_m])
+    q_drop = model.ik(drop_tcp, top_down(drop_tcp, yaw).orientation, segments[-1].q[-1], restarts=4)
+    segments.append(free_move(model, segments[-1].q[-1], q_drop, cfg, "retreat", None))
+    segments[-1].grip_N = np.full(len(segments[-1].t), grip[-1])
+    model.carry(None)
+    segments.append(Segment("drop", np.array([0.0, 1e-3]), np.stack([q_drop] * 2), np.zeros((2, 7)),
+                            open_to_m=cfg.gripper.max_opening_m, hold_s=DROP_WAIT_S))
+    segments.append(free_move(model, q_drop, PARK_Q, cfg, "park", cfg.gripper.max_opening_m))
+    for seg in segments:
+        bad = check_limits(seg.t, seg.q, seg.qd)
+        if bad:
+            raise UnreachableError(f"the {seg.name} segment breaks the Panda's {', '.join(bad)} limits")
+    return segments

@@ -1,0 +1,96 @@
+"""The Franka Emika Panda arm in PyBullet, with the project's Franka-like hand on its flange.
+
+The arm is pybullet_data's ``franka_panda/panda.urdf`` (kinematics, masses, joint limits of the
+real arm). That file's own hand and fingers are hidden and take no part in collisions: the hand is
+``sim.gripper.Gripper`` (the same geometry, force-limited gear-coupled fingers and force readings
+the planner's master simulation uses), fixed to the URDF's ``panda_hand`` frame by a stiff
+constraint. So the hand that uproots a mushroom in the "real world" is the hand the plan was made
+for; what differs is everything around it: the arm's dynamics and tracking, the perception error and
+the mushrooms' true parameters.
+
+Limits are the Panda's datasheet values (joint position limits from the URDF, velocity
+2.175 / 2.61 rad/s, acceleration 15 / 7.5 / 10 / 12.5 / 15 / 20 / 20 rad/s^2, torque 87 / 12 N m).
+The arm runs under PyBullet's joint position control with those torque limits, tracking a
+time-parameterised joint trajectory interpolated every physics step.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pybullet
+import pybullet_data
+
+from ..sim.bullet import Body, Pose, World
+
+PANDA_URDF = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
+ARM_JOINTS: tuple[int, ...] = tuple(range(7))
+HAND_LINK = 8                      # panda_hand: the frame the project's hand is mounted in
+HIDDEN_LINKS = (8, 9, 10, 11)      # the URDF's hand, fingers and grasp target
+ARM_LINKS = tuple(range(-1, 8))    # base and links 1-8 (what collides)
+
+
+class PandaLimits:
+    """Joint limits of the Franka Emika Panda (datasheet; positions from the URDF)."""
+
+    lower: np.ndarray = np.array([-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671])
+    upper: np.ndarray = np.array([2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671])
+    velocity: np.ndarray = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+    acceleration: np.ndarray = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+    torque: np.ndarray = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+
+    def within(self, q: np.ndarray, tol: float = 1e-6) -> bool:
+        q = np.asarray(q)
+        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+
+LIMITS = PandaLimits()
+#: Where the arm waits while the bed is scanned: folded up over its base, out of the camera's view.
+PARK_Q = np.array([0.0, -1.3, 0.0, -2.8, 0.0, 1.6, 0.785])
+
+
+def load_panda(world: World, base: Pose) -> Body:
+    """The URDF arm, fixed at ``base``, with its own hand hidden and collision-free."""
+    p = world.p
+    uid = p.loadURDF(PANDA_URDF, base.position.tolist(), base.orientation.tolist(), useFixedBase=True,
+                     flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
+    body = Body(world, uid)
+    for link in HIDDEN_LINKS:
+        p.changeVisualShape(uid, link, rgbaColor=[0, 0, 0, 0])
+        p.setCollisionFilterGroupMask(uid, link, 0, 0)
+        p.changeDynamics(uid, link, mass=1e-3)   # the project's hand carries the hand's mass
+    return body
+
+
+class PandaArm:
+    """The arm under joint position control; ``command`` sets the joint targets each physics step."""
+
+    def __init__(self, world: World, base: Pose, position_gain: float = 0.3, velocity_gain: float = 1.0) -> None:
+        self.world = world
+        self.body = load_panda(world, base)
+        self.base = base
+        self.position_gain, self.velocity_gain = position_gain, velocity_gain
+        self.reset(PARK_Q)
+
+    def reset(self, q: np.ndarray) -> None:
+        """Put the arm at ``q`` at rest (no motion) and hold it there."""
+        for j, v in zip(ARM_JOINTS, q, strict=True):
+            self.body.reset_joint(j, float(v))
+        self.command(np.asarray(q, dtype=float), np.zeros(7))
+
+    def command(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Track joint positions ``q`` with feed-forward velocities ``qd`` within the torque limits."""
+        self.world.p.setJointMotorControlArray(
+            self.body.uid, list(ARM_JOINTS), pybullet.POSITION_CONTROL, targetPositions=list(map(float, q)),
+            targetVelocities=list(map(float, qd)), forces=LIMITS.torque.tolist(),
+            positionGains=[self.position_gain] * 7, velocityGains=[self.velocity_gain] * 7)
+
+    def q(self) -> np.ndarray:
+        return self.body.joint_states(ARM_JOINTS)[0]
+
+    def qd(self) -> np.ndarray:
+        return self.body.joint_states(ARM_JOINTS)[1]
+
+    def hand_pose(self) -> Pose:
+        return self.body.link_pose(HAND_LINK)

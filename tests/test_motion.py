@@ -1,0 +1,143 @@
+"""Issue 7: the "real world" Panda, IK and RRT-Connect, trajectory timing and Real2Sim."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mushroom_harvest.config import Config
+from mushroom_harvest.motion.model import ArmModel, UnreachableError, angle_deg
+from mushroom_harvest.motion.pick import blend, interpolate_waypoints, polyline_distance
+from mushroom_harvest.motion.rrt import check_segment, plan_joint_path, seed_ompl
+from mushroom_harvest.motion.trajectory import check_limits, stretch_to_limits, time_joint_path, trapezoid
+from mushroom_harvest.planning.waypoints import Waypoint
+from mushroom_harvest.real2sim import hand_yaw, orientation_with_yaw, spec_from_detection
+from mushroom_harvest.robot.panda import LIMITS, PARK_Q
+from mushroom_harvest.robot.world import RealWorld, perturb_materials
+from mushroom_harvest.scene import Bed, MushroomSpec, generate_bed, single_mushroom_scene
+from mushroom_harvest.sim.gripper import tcp_of, top_down
+
+CFG = Config()
+BASE_XYZ = (CFG.harvest.arm_base_x_m, CFG.harvest.arm_base_y_m, CFG.harvest.arm_base_z_m)
+
+
+def _model(obstacles=()) -> ArmModel:
+    from mushroom_harvest.sim.bullet import Pose
+
+    return ArmModel(CFG, Pose.of(BASE_XYZ), Bed(), obstacles)
+
+
+def test_ik_round_trip_and_unreachable_reason() -> None:
+    with _model() as model:
+        rng = np.random.default_rng(3)
+        for _ in range(6):
+            tcp = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.12, 0.12), rng.uniform(0.02, 0.15)])
+            orn = top_down(tcp, rng.uniform(-1.5, 1.5)).orientation
+            q = model.ik(tcp, orn, PARK_Q, restarts=4)
+            assert LIMITS.within(q)
+            hand = model.fk(q)
+            got = tcp_of(hand)
+            assert np.linalg.norm(got - tcp) < 5e-4
+            assert angle_deg(hand.orientation, orn) < 0.5
+        with pytest.raises(UnreachableError, match="reaches"):
+            model.ik(np.array([0.6, 0.0, 0.05]), top_down(np.zeros(3)).orientation, PARK_Q)
+
+
+def test_rrt_connect_goes_around_an_obstacle_the_straight_line_hits() -> None:
+    seed_ompl(0)
+    # a tall post between two hand poses over the bed
+    post = MushroomSpec(id=9, position=(0.08, 0.0, 0.0), orientation=(0, 0, 0, 1), cap_diameter=0.06,
+                        cap_height=0.08, stem_diameter=0.02, stem_height=0.1)
+    with _model([post]) as model:
+        a = model.ik(np.array([0.08, -0.14, 0.12]), top_down(np.zeros(3)).orientation, PARK_Q, restarts=4)
+        b = model.ik(np.array([0.08, 0.14, 0.12]), top_down(np.zeros(3)).orientation, a, restarts=4)
+        assert check_segment(model, a, b), "the test needs a straight line through the post"
+        path = plan_joint_path(model, a, b, 5.0)
+        assert np.allclose(path[0], a) and np.allclose(path[-1], b)
+        for qa, qb in itertools.pairwise(path):
+            assert not check_segment(model, qa, qb, step_rad=0.01)
+
+
+def test_joint_timing_respects_the_panda_limits_and_the_trapezoid_time() -> None:
+    path = np.stack([PARK_Q, PARK_Q + np.array([1.0, -0.5, 0.3, 0.4, -0.8, 0.2, 1.2]), PARK_Q])
+    t, q, qd = time_joint_path(path, 0.001, 0.5, 0.3)
+    assert np.allclose(q[-1], path[-1]) and np.allclose(qd[-1], 0.0, atol=1e-9)
+    assert (np.abs(qd) <= LIMITS.velocity * 0.5 + 1e-9).all()
+    acc = np.abs(np.diff(qd, axis=0)) / np.diff(t)[:, None]
+    assert (acc <= LIMITS.acceleration * 0.3 * 1.01).all()
+    # each piece lasts the slowest joint's rest-to-rest trapezoid time
+    d = np.abs(path[1] - path[0])
+    expected = max(trapezoid(float(dj), float(v), float(a)) for dj, v, a in
+                   zip(d, LIMITS.velocity * 0.5, LIMITS.acceleration * 0.3, strict=True))
+    assert t[-1] == pytest.approx(2 * expected, rel=1e-3)
+    assert check_limits(t, q, qd) == []
+
+
+def test_stretch_brings_a_too_fast_path_within_limits() -> None:
+    t = np.linspace(0.0, 0.1, 11)
+    q = PARK_Q + np.outer(np.sin(np.linspace(0, np.pi, 11)), np.full(7, 0.5))
+    t2, qd2, k = stretch_to_limits(t, q)
+    assert k > 1.0 and check_limits(t2, q, qd2) == []
+
+
+def test_blend_bounds_acceleration_and_stays_close_to_the_corners() -> None:
+    wps = [Waypoint(0.0, (0, 0, 0), (0, 0, 0, 1), "contact"), Waypoint(0.1, (0.0, 0.01, 0.0), (0, 0, 0, 1), "a"),
+           Waypoint(0.5, (0.0, 0.01, 0.04), (0, 0, 0, 1), "end")]
+    dt = 0.01
+    pos, quat = interpolate_waypoints(wps, np.arange(0.0, 0.5 + 1e-9, dt))
+    out, _, _ = blend(pos, quat, dt, 1.0, 10.0)
+    v = np.diff(out, axis=0) / dt
+    acc = np.linalg.norm(np.diff(v, axis=0), axis=1) / dt
+    assert acc.max() <= 1.0 + 1e-6
+    assert np.allclose(out[0], pos[0]) and np.allclose(out[-1], pos[-1])     # at rest at both ends
+    assert np.linalg.norm(v[0]) < 1e-9 and np.linalg.norm(v[-1]) < 1e-9
+    offset = polyline_distance(out, np.array([w.position for w in wps])).max()
+    assert 0.0 < offset < 2e-3   # rounds the corner, within the waypoint tolerance
+
+
+def test_orientation_with_yaw_keeps_axis_and_yaw() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        axis = np.array([rng.normal(0, 0.1), rng.normal(0, 0.1), 1.0])
+        axis /= np.linalg.norm(axis)
+        yaw = rng.uniform(-3.0, 3.0)
+        qt = orientation_with_yaw(axis, yaw)
+        assert np.allclose(Rotation.from_quat(qt).apply([0, 0, 1]), axis, atol=1e-9)
+        assert Rotation.from_quat(qt).as_euler("xyz")[2] == pytest.approx(yaw, abs=1e-9)
+    assert hand_yaw(top_down(np.zeros(3), 0.7).orientation) == pytest.approx(0.7)
+
+
+def test_real2sim_spec_reproduces_a_true_mushroom_from_its_visible_shape() -> None:
+    true = generate_bed(3, 2).mushrooms[1]
+    spec = spec_from_detection(0, true.apex, true.axis, true.cap_diameter, true.cap_height, 0.0)
+    assert np.allclose(spec.apex, true.apex, atol=1e-9)
+    assert spec.stem_height == pytest.approx(true.stem_height, abs=1e-3)   # from the casing plane
+    assert 0.010 <= spec.stem_diameter <= 0.020
+
+
+def test_true_parameters_are_drawn_within_the_spreads_and_seeded() -> None:
+    scene = generate_bed(6, 1)
+    a, b, c = perturb_materials(scene, CFG, 0), perturb_materials(scene, CFG, 0), perturb_materials(scene, CFG, 1)
+    m, h = CFG.mushroom, CFG.harvest
+    e = np.array([s.material["young_modulus_Pa"] for s in a.mushrooms]) / m.young_modulus_Pa
+    y = np.array([s.material["yield_stress_Pa"] for s in a.mushrooms]) / m.yield_stress_Pa
+    mu = np.array([s.material["cap_lateral_friction"] for s in a.mushrooms]) - m.cap_lateral_friction
+    assert (np.abs(e - 1) <= h.stiffness_spread).all() and (np.abs(y - 1) <= h.yield_spread).all()
+    assert (np.abs(mu) <= h.friction_spread + 1e-12).all() and np.std(e) > 0.01
+    assert a == b and a != c
+
+
+def test_arm_tracks_a_timed_trajectory_with_the_hand_on_its_flange() -> None:
+    scene = single_mushroom_scene()
+    with RealWorld(scene, CFG) as world, _model(scene.mushrooms) as model:
+        goal_tcp = scene.mushrooms[0].apex + np.array([0.0, 0.0, 0.08])
+        q_goal = model.ik(goal_tcp, top_down(goal_tcp).orientation, PARK_Q, restarts=4)
+        path = plan_joint_path(model, world.arm.q(), q_goal, 3.0)
+        t, q, qd = time_joint_path(path, 0.01, 0.5, 0.3)
+        world.run(t, q, qd, None)
+        world.settle(0.2)
+        assert np.linalg.norm(world.gripper.tcp() - goal_tcp) < 1e-3
+        assert world.attached(0)
