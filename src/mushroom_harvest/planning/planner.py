@@ -95,21 +95,25 @@ class PlanResult:
 
 def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, workers: int = 0,
                    progress: Progress | None = None, video_every: int = 0, run_full: bool = False,
-                   camera: Any = None) -> PlanResult:
+                   camera: Any = None, stop_after_detach_s: float | None = None) -> PlanResult:
     """Plan the uprooting of ``target_id``; ``run_full`` carries on to the time limit after the
-    goal is reached (for benchmarks); ``video_every`` > 0 renders the master every n steps."""
+    goal is reached (for benchmarks); ``video_every`` > 0 renders the master every n steps;
+    ``stop_after_detach_s`` ends the plan that long after the root failed, before the goal (the
+    harvesting loop lifts the freed mushroom with a motion of its own)."""
     wall0 = time.perf_counter()
     nworkers = resolve_workers(workers)
     sub = planning_scene(scene, target_id)
     master = UprootSim(sub, target_id, cfg)
     try:
-        return _plan(master, sub, target_id, cfg, seed, nworkers, progress, video_every, run_full, camera, wall0)
+        return _plan(master, sub, target_id, cfg, seed, nworkers, progress, video_every, run_full, camera, wall0,
+                     stop_after_detach_s)
     finally:
         master.close()
 
 
 def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
-          progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float) -> PlanResult:
+          progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float,
+          stop_after_detach_s: float | None = None) -> PlanResult:
     master.close_on_cap(cfg.mppi.initial_grip_N)
     if not master.mushroom.attached:
         raise ConfigError(f"mushroom {target_id} came free while the gripper closed on it "
@@ -153,6 +157,10 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
                 reached = True
                 if not run_full:
                     break
+            fail = master.sim.failures[master.index]
+            if (stop_after_detach_s is not None and fail is not None
+                    and master.sim.time_s - fail.time_s >= stop_after_detach_s - 1e-9):
+                break
     finally:
         if pool is not None:
             pool.close()
