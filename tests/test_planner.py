@@ -45,7 +45,7 @@ def test_cost_terms_follow_eq4_to_7() -> None:
     np.testing.assert_allclose(terms.force, [0.0, 0.0, cfg.cost.w_force * 3.01, cfg.cost.w_force * 5.0])
     # eq. 7, held at S_y once detached (and capped there while attached)
     np.testing.assert_allclose(terms.stress, -cfg.cost.w_stress * np.array([1000.0, 8000.0, 8000.0, 8000.0]))
-    np.testing.assert_allclose(terms.total, terms.dist + terms.force + terms.stress)
+    np.testing.assert_allclose(terms.total, terms.dist + terms.force + terms.stress + terms.neighbour)
     # eq. 6 as printed (force inside the limit) can be added; it is off by default
     gentle = cfg.replace(cost={"w_grip": 0.1})
     np.testing.assert_allclose(picking_cost(q, goal, gentle, 8000.0).force[:2], [0.2, 0.299])
@@ -53,6 +53,40 @@ def test_cost_terms_follow_eq4_to_7() -> None:
     off = cfg.replace(cost={"w_force": 0.0, "w_stress": 0.0})
     t2 = picking_cost(q, goal, off, 8000.0)
     assert not t2.force.any() and not t2.stress.any()
+
+
+def test_neighbour_term_weighs_their_root_stress_and_tear_outs() -> None:
+    cfg = Config().replace(cost={"w_neighbour": 1.0, "w_neighbour_detach": 5.0})
+    q = _quantities(3)
+    q[:, Q["neighbour_vm_Pa"]] = [0.0, 4000.0, 4000.0]
+    q[:, Q["neighbours_detached"]] = [0, 0, 1]
+    terms = picking_cost(q, np.zeros(3), cfg, yield_stress_Pa=8000.0)
+    np.testing.assert_allclose(terms.neighbour, [0.0, 0.5 * cfg.cost.w_neighbour,
+                                                 0.5 * cfg.cost.w_neighbour + cfg.cost.w_neighbour_detach])
+    assert not picking_cost(q, np.zeros(3), Config(), 8000.0).neighbour.any()   # the paper's cost by default
+
+
+def test_pushing_the_target_into_a_neighbour_loads_the_neighbours_root() -> None:
+    """The quantity behind C_neigh comes from the engine: a neighbour pressed by the target's cap
+    feels root stress, one pulled away from does not."""
+    from dataclasses import replace
+
+    from mushroom_harvest.scene import Scene, default_mushroom
+
+    a = default_mushroom((0.0, 0.0, 0.0))
+    b = replace(default_mushroom((a.cap_diameter + 0.001, 0.0, 0.0)), id=1)
+    scene = Scene(bed=single_mushroom_scene().bed, mushrooms=(a, b))
+    peaks = {}
+    for direction in (1.0, -1.0):
+        sim = UprootSim(scene, 0, Config())
+        try:
+            sim.close_on_cap(2.0, settle_s=0.2)
+            act = np.array([0.05 * direction, 0, 0, 0, 0, 0, 2.0 / 3.0])
+            qs = np.array([sim.apply(act) for _ in range(15)])
+            peaks[direction] = qs[:, Q["neighbour_vm_Pa"]].max()
+        finally:
+            sim.close()
+    assert peaks[1.0] > 500.0 and peaks[1.0] > 5 * peaks[-1.0]
 
 
 def test_twist_is_bounded_in_speed_and_acceleration() -> None:

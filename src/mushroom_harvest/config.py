@@ -151,6 +151,11 @@ class CostConfig:
              "the text's reading)", 0.0, 1e6, lo_open=False)
     w_stress: float = _field(1.0e-4, "omega_sigma: root stress reward weight (eq. 7)", 0.0, 1e6,
                              lo_open=False)
+    w_neighbour: float = _field(
+        0.0, "weight of the highest neighbour root stress, in units of S_y (not in the paper, off by default: "
+             "at 1.0 a 54 mm cap's plan no longer reached its goal in 1.4 s)", 0.0, 1e6, lo_open=False)
+    w_neighbour_detach: float = _field(0.0, "cost per neighbour whose root the maneuver tore (not in the paper, "
+                                            "off by default)", 0.0, 1e6, lo_open=False)
     goal_offset_m: float = _field(0.05, "the goal is the cap's start position raised by this (m)", 0.0, 1.0)
     goal_tolerance_m: float = _field(0.005, "the plan ends when the freed cap is this close to the goal (m)",
                                      0.0, 1.0)
@@ -205,6 +210,9 @@ class HarvestConfig:
     plan_yield_factor: float = _field(
         1.5, "robust planning: the master's S_y is the configured one times this, so that a plan tears out the "
              "strongest, softest root of the spread: (1 + yield_spread) / (1 - stiffness_spread) = 1.5", 0.0, 10.0)
+    retry_yield_gain: float = _field(
+        1.3, "a retry at a mushroom whose root held plans against an S_y this much higher again", 1.0, 10.0,
+        lo_open=False)
     arm_base_x_m: float = _field(-0.55, "Panda base position beside the bed, x (bed centre at 0) (m)", -3.0, 3.0)
     arm_base_y_m: float = _field(0.0, "Panda base position, y (m)", -3.0, 3.0)
     arm_base_z_m: float = _field(0.0, "Panda base height (the casing surface is at the bed's casing_height) (m)",

@@ -24,6 +24,11 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
     C_stress = -w_sigma * sigma_VM while attached, -w_sigma * S_y once detached     (eq. 7)
                Held at S_y after failure so that the reward does not vanish at success (the
                literal eq. 7 teaches the planner to hold the root just below yield).
+    C_neigh  = w_n * max_n(sigma_VM,n) / S_y + w_nd * (neighbours torn out)       (not in the paper)
+               The master holds the target's neighbours; the paper's cost ignores them, so a bend
+               may as well push into one and tear it out. This term can make sparing them part of
+               the optimum. Off by default (the paper's cost): at w_n = 1 the plan for a 54 mm cap
+               beside a neighbour no longer reached its goal within 1.4 s.
 """
 
 from __future__ import annotations
@@ -54,6 +59,8 @@ QUANTITY_NAMES: tuple[str, ...] = (
     "tcp_x", "tcp_y", "tcp_z", "cap_x", "cap_y", "cap_z", "grip_N", "von_mises_Pa", "attached",
     "axial_Pa", "bending_Pa", "torsion_Pa", "tilt_deg", "apex_z",
     "qx", "qy", "qz", "qw",  # the hand's orientation (for waypoints)
+    "neighbour_vm_Pa",       # the highest root stress of any other mushroom during the step
+    "neighbours_detached",   # how many other mushrooms' roots have failed
 )
 Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
 
@@ -100,6 +107,7 @@ class UprootSim:
                               f"gripper's {cfg.gripper.max_opening_m} m opening with 1 cm to spare")
         self.gripper = self.sim.add_gripper(grasp, opening_m=spec.cap_diameter + 0.01)
         self.index = self.sim.mushrooms.index(self.mushroom)
+        self._neighbour_vm = 0.0
         self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
         self.twist = np.zeros(6)
         dt = cfg.sim.control_dt_s
@@ -137,7 +145,8 @@ class UprootSim:
         grip = float(np.clip(action[6], 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N)) * cfg.gripper.f_safe_N
         if abs(grip - self.gripper.grip_force_N) > 1e-9:
             self.gripper.close(grip)
-        self.sim.step_control(Pose(flange, orn))
+        log = self.sim.step_control(Pose(flange, orn))
+        self._neighbour_vm = float(np.delete(log.von_mises_Pa, self.index).max(initial=0.0))
         return self.quantities()
 
     def quantities(self) -> np.ndarray:
@@ -156,6 +165,8 @@ class UprootSim:
         out[Q["tilt_deg"]] = m.tilt_deg()
         out[Q["apex_z"]] = float(m.apex()[2])
         out[Q["qx"]:Q["qw"] + 1] = hand.orientation
+        out[Q["neighbour_vm_Pa"]] = self._neighbour_vm
+        out[Q["neighbours_detached"]] = sum(not n.attached for i, n in enumerate(self.sim.mushrooms) if i != self.index)
         return out
 
     def rollouts(self, actions: np.ndarray) -> np.ndarray:
@@ -184,10 +195,11 @@ class CostTerms:
     dist: np.ndarray
     force: np.ndarray
     stress: np.ndarray
+    neighbour: np.ndarray
 
     @property
     def total(self) -> np.ndarray:
-        return self.dist + self.force + self.stress
+        return self.dist + self.force + self.stress + self.neighbour
 
 
 def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: float) -> CostTerms:
@@ -200,7 +212,9 @@ def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: 
     attached = q[..., Q["attached"]] > 0.5
     stress = -c.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], yield_stress_Pa),
                                     yield_stress_Pa)
-    return CostTerms(dist, force, stress)
+    neighbour = (c.w_neighbour * q[..., Q["neighbour_vm_Pa"]] / yield_stress_Pa
+                 + c.w_neighbour_detach * q[..., Q["neighbours_detached"]])
+    return CostTerms(dist, force, stress, neighbour)
 
 
 # ----------------------------------------------------------------------------- workers

@@ -60,6 +60,8 @@ def plot_plan(result, path: Path) -> Path:  # type: ignore[no-untyped-def]
     axes[0].plot(t, terms.dist, label="C_dist (eq. 5)")
     axes[0].plot(t, terms.force, label="C_force (eq. 6)")
     axes[0].plot(t, terms.stress, label="C_stress (eq. 7)")
+    if np.any(terms.neighbour):
+        axes[0].plot(t, terms.neighbour, label="C_neigh (neighbours)")
     axes[0].plot(t, terms.total, "k", lw=1.2, label="C_pick (eq. 4)")
     axes[0].set_ylabel("cost per step")
     axes[1].plot(t, q[:, Q["von_mises_Pa"]] / 1e3, label="Von Mises")
