@@ -143,6 +143,10 @@ from .perception.commands import scan_cmd  # noqa: E402
 
 cli.add_command(scan_cmd)
 
+from .perception.detect import detect_cmd  # noqa: E402
+
+cli.add_command(detect_cmd)
+
 
 def main() -> None:
     """Entry point: one clear line and exit code 2 for any malformed input."""

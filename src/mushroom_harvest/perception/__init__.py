@@ -9,9 +9,11 @@ Stages (each a module, joined by small values):
 - ``fusion``: Open3D TSDF integration (a 40^3 grid of a 30 cm cube for VGN, a finer one for the
   point cloud) and point-cloud extraction;
 - ``estimate``: casing plane removal, instance separation, per-cap model fit (``Detection``);
-- ``metrics``: detections against ground truth; ``commands``: ``mushroom-harvest scan``.
+- ``metrics``: detections against ground truth; ``commands``: ``mushroom-harvest scan``;
+- ``inputs``, ``bedframe``, ``detect``: ``mushroom-harvest detect`` on a user's own point clouds and
+  depth recordings (readers, the casing plane and up direction from the data, the pipeline).
 
-The parameters are ``PerceptionConfig`` below (sections camera, noise, scan, fusion, estimate), kept
+The parameters are ``PerceptionConfig`` below (sections camera, noise, scan, fusion, estimate, detect), kept
 here rather than in ``config.py`` while the stage settles; ``PerceptionConfig.from_dict`` validates
 them like every other section (``mushroom_harvest.config.build_section``).
 """
@@ -118,15 +120,35 @@ class EstimateConfig:
                                              "higher neighbour (m)", 0.0, 0.1, lo_open=False)
     min_cap_diameter_m: float = _field(0.015, "smaller fitted caps are rejected (m)", 0.0, 0.5, lo_open=False)
     max_cap_diameter_m: float = _field(0.09, "larger fitted caps are rejected (m)", 0.0, 0.5)
-    min_points: int = _field(150, "a cap needs at least this many points", 0, 10**7, lo_open=False)
+    min_points: int = _field(60, "a cap needs at least this many points (a 20 mm cap gives ~150 at 1.5 mm)", 0,
+                             10**7, lo_open=False)
+    fit_max_points: int = _field(1000, "a cap fit uses a seeded subsample of at most this many points", 20, 10**6)
     min_score: float = _field(0.3, "detections below this confidence are dropped", 0.0, 1.0, lo_open=False)
     fit_loss_m: float = _field(0.001, "scale of the robust (Cauchy) loss in the cap fit (m)", 0.0, 0.1)
     tilt_prior_deg: float = _field(10.0, "std of the weak prior on a cap's tilt in its fit; 0: none (deg)", 0.0,
                                    90.0, lo_open=False)
 
 
+@dataclass(frozen=True)
+class DetectConfig:
+    """``mushroom-harvest detect`` on a user's own data: how a cloud is cleaned and the bed found."""
+
+    voxel_m: float = _field(0.0015, "a point cloud is downsampled to one point per voxel of this edge "
+                                    "(Open3D voxel_down_sample; the fine TSDF's voxel) (m)", 0.0, 0.05)
+    outlier_radius_m: float = _field(0.005, "edge of the cells whose 3 x 3 x 3 block round a point's own is its "
+                                            "neighbourhood (at least 2 voxels) (m)", 0.0, 0.1)
+    outlier_min_neighbours: int = _field(6, "points with fewer other points in their neighbourhood are "
+                                            "outliers; 0: keep all", 0, 1000, lo_open=False)
+    casing_cell_m: float = _field(0.015, "cell of the casing height grid heights are measured from (an uneven "
+                                        "casing); 0: the RANSAC plane (m)", 0.0, 1.0, lo_open=False)
+    casing_band_m: float = _field(0.008, "casing points lie within this of the RANSAC plane (m)", 0.0, 0.1)
+    max_height_m: float = _field(0.15, "points farther above the casing are not the bed (m)", 0.0, 2.0)
+    margin_m: float = _field(0.01, "fused region of a recording beyond the extent of its casing (m)", 0.0, 1.0,
+                             lo_open=False)
+
+
 _SECTIONS: dict[str, type] = {"camera": CameraConfig, "noise": NoiseConfig, "scan": ScanConfig,
-                              "fusion": FusionConfig, "estimate": EstimateConfig}
+                              "fusion": FusionConfig, "estimate": EstimateConfig, "detect": DetectConfig}
 
 
 @dataclass(frozen=True)
@@ -138,6 +160,7 @@ class PerceptionConfig:
     scan: ScanConfig = field(default_factory=ScanConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     estimate: EstimateConfig = field(default_factory=EstimateConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "perception") -> PerceptionConfig:

@@ -16,7 +16,12 @@ No learned model: geometry does it.
    begins: the rim circle's centre relative to the sphere's, and the band's direction; a weak
    prior on the tilt holds caps whose band is unseen. Points of a cluster are then reassigned to
    the cap whose surface they lie on and the caps refitted, so that a neighbour's margin does not
-   drag a fit.
+   drag a fit. Points well under the height map's top surface inside a cap's disc are left out
+   (a stem seen from the side: the model is the cap's outer surface), the radius is bounded by the
+   region's plan area and by the farthest of the cap's points from its axis (a flat, open cap's
+   dome could otherwise grow along its sphere past the rim), and a fit that ends at the deepest
+   cap shape allowed is retried from a narrower, upright start (its margin had grown down onto
+   what lies under a too-wide rim).
 4. Confidence: the share of the region's points on the fitted surface times a plausibility factor
    of the fitted shape (diameter, height ratio, rim above the casing, enough points).
 """
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import open3d as o3d
@@ -264,7 +270,7 @@ def cap_residuals(params: np.ndarray, points: np.ndarray) -> np.ndarray:
     w = points - apex
     z = w @ u
     zz = z + h
-    r = np.linalg.norm(w - z[:, None] * u, axis=1)
+    r = np.sqrt(np.maximum(np.einsum("ij,ij->i", w, w) - z * z, 0.0))
     zc = h - R
     rho = np.hypot(r, zz - zc)
     on_arc = zc + R * (zz - zc) / np.maximum(rho, 1e-12) >= b
@@ -299,7 +305,8 @@ def initial_params(points: np.ndarray, top_xy: np.ndarray, area_m2: float, cfg: 
 
 
 def fit_cap(points: np.ndarray, x0: np.ndarray, cfg: EstimateConfig, rng: np.random.Generator,
-            rounds: int = 4, max_points: int = 2000, soft_start: bool = True) -> tuple[CapFit, np.ndarray]:
+            rounds: int = 4, max_points: int = 2000, soft_start: bool = True,
+            max_radius_m: float | None = None) -> tuple[CapFit, np.ndarray]:
     """Robust fit of the cap model; returns the fit and the mask of the points it used last.
 
     Scipy's bounded trust-region least squares on at most ``max_points`` points (a seeded
@@ -321,7 +328,9 @@ def fit_cap(points: np.ndarray, x0: np.ndarray, cfg: EstimateConfig, rng: np.ran
     lo = np.array([x0[0] - 0.01, x0[1] - 0.01, x0[2] - 0.01, -MAX_TILT, -MAX_TILT,
                    0.5 * cfg.min_cap_diameter_m, HEIGHT_RATIO[0]])
     hi = np.array([x0[0] + 0.01, x0[1] + 0.01, x0[2] + 0.01, MAX_TILT, MAX_TILT,
-                   0.5 * cfg.max_cap_diameter_m, HEIGHT_RATIO[1]])
+                   0.5 * cfg.max_cap_diameter_m if max_radius_m is None else
+                   float(np.clip(max_radius_m, 0.5 * cfg.min_cap_diameter_m + 1e-6, 0.5 * cfg.max_cap_diameter_m)),
+                   HEIGHT_RATIO[1]])
     prior = 0.5 * cfg.fit_loss_m / math.tan(math.radians(cfg.tilt_prior_deg)) if cfg.tilt_prior_deg > 0 else 0.0
     x = np.clip(x0, lo + 1e-9, hi - 1e-9)
     fit = CapFit(x)
@@ -362,7 +371,7 @@ def _score(fit: CapFit, points: np.ndarray, used: np.ndarray, rim_height_m: floa
     d = 2.0 * fit.radius
     plausible = 1.0 if cfg.min_cap_diameter_m < d < cfg.max_cap_diameter_m else 0.0
     k = fit.params[6]
-    edge = 0.02  # a ratio pinned at its bound is a fit that failed
+    edge = RATIO_EDGE  # a ratio pinned at its bound is a fit that failed
     plausible *= float(np.clip((k - HEIGHT_RATIO[0]) / edge, 0.0, 1.0)
                        * np.clip((HEIGHT_RATIO[1] - k) / edge, 0.0, 1.0))
     plausible *= float(np.clip(rim_height_m / 0.01, 0.0, 1.0))
@@ -370,12 +379,22 @@ def _score(fit: CapFit, points: np.ndarray, used: np.ndarray, rim_height_m: floa
     return float(np.clip(inlier, 0.0, 1.0) * plausible)
 
 
-def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0) -> list[Detection]:
-    """Every mushroom on a fused cloud of a bed (world frame)."""
+class Casing(Protocol):
+    """What estimation needs of the casing: the height of points above it (m)."""
+
+    def height(self, points: np.ndarray) -> np.ndarray: ...
+
+
+def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0,
+                       casing: Casing | None = None) -> list[Detection]:
+    """Every mushroom on a fused cloud of a bed (world frame, z up: the height map looks down z).
+
+    ``casing``: the casing the heights are measured from (a ``Plane``, or ``bedframe``'s
+    ``CasingSurface`` for an uneven one); default, the RANSAC plane of the points."""
     rng = np.random.default_rng(seed)
     if len(points) < 100:
         return []
-    plane, _ = fit_casing_plane(points, cfg.plane_threshold_m, seed)
+    plane = casing if casing is not None else fit_casing_plane(points, cfg.plane_threshold_m, seed)[0]
     heights = plane.height(points)
     fg = heights > cfg.min_height_m
     p, hgt = points[fg], heights[fg]
@@ -386,8 +405,11 @@ def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0) -
     iy, ix = hmap.cells(p[:, :2])
     point_label = labels[iy, ix]
     contested = _contested(labels, CONTESTED_CELLS)[iy, ix]
+    # Points well under the top surface of their cell: the stem under a cap, seen from the side.
+    under_top = np.nan_to_num(hmap.height, nan=0.0)[iy, ix] - hgt > UNDER_TOP_M
     areas = np.bincount(labels.ravel(), minlength=int(labels.max()) + 1) * cfg.grid_m**2
     fits: list[CapFit] = []
+    bounds: list[float] = []
     for lab in range(1, int(labels.max()) + 1):
         mine = point_label == lab
         if mine.sum() < cfg.min_points:
@@ -395,8 +417,16 @@ def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0) -
         x0 = initial_params(p[mine], tops[lab - 1], float(areas[lab]), cfg)
         # The first fit leaves out the cells next to another region: a cell there holds the top of
         # one cap and, below it, the edge of its neighbour. The refit below gets them back.
-        near = mine & ~contested & (np.linalg.norm(p[:, :2] - x0[:2], axis=1) < 1.5 * x0[5] + GATE_M)
-        fit, _ = fit_cap(p[near], x0, cfg, rng)
+        # It also leaves out the points under the top surface well inside the cap's disc (a stem
+        # seen from the side, which on a small cap outnumbers the cap and tips the fit over; the
+        # model is the cap's outer surface only); the margin band, at the disc's edge, stays.
+        dist = np.linalg.norm(p[:, :2] - x0[:2], axis=1)
+        near = mine & ~contested & (dist < 1.5 * x0[5] + GATE_M) & ~(under_top & (dist < INTERIOR * x0[5]))
+        # The plan area bounds the radius: a flat (open) cap's short margin hardly pins its rim, and
+        # a dome can otherwise grow along its own sphere past the rim at no cost.
+        a_max = max(RADIUS_SLACK * x0[5], x0[5] + 0.004)
+        fit, _ = fit_cap(p[near], x0, cfg, rng, max_points=cfg.fit_max_points, max_radius_m=a_max)
+        bounds.append(a_max)
         fits.append(fit)
     if not fits:
         return []
@@ -404,18 +434,41 @@ def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0) -
     owner = _assign(p, fits)
     detections = []
     for i, first in enumerate(fits):
-        mine = owner == i
+        hidden = under_top & (np.linalg.norm(p[:, :2] - first.apex[:2], axis=1) < INTERIOR * first.radius)
+        mine = (owner == i) & ~hidden
+        # Nor past the farthest of its points from its axis: no data says the cap reaches farther.
+        w = p[mine] - first.apex
+        reach = np.linalg.norm(w - np.outer(w @ first.axis, first.axis), axis=1)
+        a_max = min(bounds[i], float(np.percentile(reach, 99)) + RIM_SLACK_M) if len(reach) else bounds[i]
         if mine.sum() < cfg.min_points:
             continue
-        fit, used = fit_cap(p[mine], first.params, cfg, rng, rounds=2, soft_start=False)
+        fit, used = fit_cap(p[mine], first.params, cfg, rng, rounds=2, max_points=cfg.fit_max_points,
+                            soft_start=False, max_radius_m=a_max)
         rim_height = float(plane.height(fit.underside_centre()[None])[0])
         score = _score(fit, p[mine], used, rim_height, cfg)
+        if fit.params[6] > HEIGHT_RATIO[1] - RATIO_EDGE:
+            # Pinned at the deepest cap: the margin grew down onto what lies under a too-wide rim
+            # (the fused surface under a big cap's edge, a stem). Start again narrower and upright.
+            x1 = fit.params.copy()
+            x1[3:5], x1[5], x1[6] = 0.0, RETRY_SHRINK * fit.radius, TYPICAL_HEIGHT_RATIO
+            retry, r_used = fit_cap(p[mine], x1, cfg, rng, max_points=cfg.fit_max_points,
+                                    max_radius_m=RETRY_SHRINK * fit.radius)
+            r_rim = float(plane.height(retry.underside_centre()[None])[0])
+            r_score = _score(retry, p[mine], r_used, r_rim, cfg)
+            if r_score > score:
+                fit, used, score = retry, r_used, r_score
         detections.append(Detection(fit.apex.copy(), fit.axis, 2.0 * fit.radius, fit.height, score, int(used.sum())))
     detections = [d for d in detections if d.score >= cfg.min_score]
     return _suppress_duplicates(detections, cfg.peak_radius_m)
 
 
 CONTESTED_CELLS = 2   # cells either side of a boundary between two regions
+UNDER_TOP_M = 0.0025  # a point this far under its height-map cell's top is hidden under a surface (m)
+INTERIOR = 0.7        # share of the starting cap radius inside which hidden points are a stem
+RADIUS_SLACK = 1.2    # a fitted cap radius is at most this times the radius of its region's plan area
+RETRY_SHRINK = 0.9    # a fit pinned at the deepest cap is retried from this share of its radius
+RATIO_EDGE = 0.02     # a height ratio this near its bound scores less, down to 0 at the bound
+RIM_SLACK_M = 0.001   # and at most this beyond the 99th percentile of its points' distance from its axis (m)
 
 
 def _contested(labels: np.ndarray, cells: int) -> np.ndarray:

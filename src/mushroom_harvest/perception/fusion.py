@@ -10,7 +10,10 @@ The fine volume (``voxel_m``) gives the point cloud with normals that the pose e
 It is Open3D's sparse ``VoxelBlockGrid`` (the tensor successor of ``ScalableTSDFVolume``, whose
 legacy implementation integrates nothing in the 0.20 wheel: every extraction comes back empty).
 Depth pixels whose points fall outside the bed (plus a margin) are not integrated: the casing
-around it only costs time.
+around it only costs time. The fused region is a ``Bed`` (``bed_box``) or any axis-aligned box of
+the world frame (``detect`` passes the region its recording covers, in a bed frame it found from
+the data); VGN's cube can sit anywhere (``vgn_origin_m``), and ``vgn_from_points`` builds the same
+grid from a point cloud when there are no depth images.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+from scipy import ndimage
 
 from ..scene import Bed
 from . import FusionConfig
@@ -62,10 +66,21 @@ def bed_box(bed: Bed, margin_m: float = BED_MARGIN_M, height_m: float = MAX_HEIG
     return (np.array([-sx, -sy, bed.casing_height - 0.02]), np.array([sx, sy, bed.casing_height + height_m]))
 
 
-def vgn_origin(bed: Bed, cfg: FusionConfig) -> np.ndarray:
-    """Lower corner of VGN's cube: centred on the bed, the casing ``vgn_floor_m`` above its floor."""
+Box = tuple[np.ndarray, np.ndarray]   # lower and upper corners of an axis-aligned box (m)
+
+
+def vgn_origin(bed: Bed, cfg: FusionConfig, centre_xy_m: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+    """Lower corner of VGN's cube: centred on ``centre_xy_m`` (default the bed's centre), the casing
+    ``vgn_floor_m`` above its floor."""
     half = cfg.vgn_size_m / 2.0
-    return np.array([-half, -half, bed.casing_height - cfg.vgn_floor_m])
+    return np.array([centre_xy_m[0] - half, centre_xy_m[1] - half, bed.casing_height - cfg.vgn_floor_m])
+
+
+def _as_box(region: Bed | Box) -> Box:
+    if isinstance(region, Bed):
+        return bed_box(region)
+    lo, hi = (np.asarray(v, dtype=float) for v in region)
+    return lo, hi
 
 
 def masked_depth(frame: DepthFrame, pose: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -103,26 +118,51 @@ def vgn_grid(volume: o3d.pipelines.integration.UniformTSDFVolume, resolution: in
     return np.where(keep, (tsdf + 1.0) * 0.5, 0.0).astype(np.float32)
 
 
-def _block_count(bed: Bed, voxel_m: float, block_resolution: int = 16) -> int:
+def _block_count(box: Box, voxel_m: float, block_resolution: int = 16) -> int:
     """Room for the blocks a bed's surfaces touch: a few layers over the fused area (the hash map
     grows if that is too few)."""
     block = voxel_m * block_resolution
-    lo, hi = bed_box(bed)
+    lo, hi = box
     return int(8 * np.prod(np.ceil((hi[:2] - lo[:2]) / block))) + 256
 
 
-def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed, cfg: FusionConfig) -> Fusion:
-    """Integrate every frame at its (refined) pose into both volumes; extract the point cloud."""
-    box = bed_box(bed)
+def _coarse_volume(origin: np.ndarray, cfg: FusionConfig) -> o3d.pipelines.integration.UniformTSDFVolume:
+    vgn_voxel = cfg.vgn_size_m / cfg.vgn_resolution
+    return o3d.pipelines.integration.UniformTSDFVolume(
+        length=cfg.vgn_size_m, resolution=cfg.vgn_resolution, sdf_trunc=cfg.vgn_trunc_voxels * vgn_voxel,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=np.asarray(origin).reshape(3, 1))
+
+
+def vgn_from_frames(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], origin: np.ndarray,
+                    cfg: FusionConfig) -> VgnGrid:
+    """VGN's grid of the cube at ``origin`` (lower corner, world frame) from depth frames."""
+    coarse = _coarse_volume(origin, cfg)
+    for frame, pose in zip(frames, poses, strict=True):
+        coarse.integrate(_rgbd(frame.depth_m), _o3d_intrinsics(frame), np.linalg.inv(pose))
+    return VgnGrid(vgn_grid(coarse, cfg.vgn_resolution), np.asarray(origin, dtype=float),
+                   cfg.vgn_size_m / cfg.vgn_resolution)
+
+
+def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed | Box, cfg: FusionConfig,
+         vgn_origin_m: np.ndarray | None = None) -> Fusion:
+    """Integrate every frame at its (refined) pose into both volumes; extract the point cloud.
+
+    ``bed``: a ``Bed`` (the region ``bed_box`` of it) or a box (lo, hi) of the world frame.
+    ``vgn_origin_m``: the lower corner of VGN's cube; default ``vgn_origin`` of the bed, or for a
+    box the cube centred on it in x and y with the casing (z = 0) ``vgn_floor_m`` above its floor."""
+    box = _as_box(bed)
     device = o3c.Device("CPU:0")
     fine = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
-        voxel_size=cfg.voxel_m, block_resolution=16, block_count=_block_count(bed, cfg.voxel_m), device=device)
-    origin = vgn_origin(bed, cfg)
+        voxel_size=cfg.voxel_m, block_resolution=16, block_count=_block_count(box, cfg.voxel_m), device=device)
+    if vgn_origin_m is not None:
+        origin = np.asarray(vgn_origin_m, dtype=float)
+    elif isinstance(bed, Bed):
+        origin = vgn_origin(bed, cfg)
+    else:
+        origin = vgn_origin(Bed(), cfg, 0.5 * (box[0][:2] + box[1][:2]))
     vgn_voxel = cfg.vgn_size_m / cfg.vgn_resolution
-    coarse = o3d.pipelines.integration.UniformTSDFVolume(
-        length=cfg.vgn_size_m, resolution=cfg.vgn_resolution, sdf_trunc=cfg.vgn_trunc_voxels * vgn_voxel,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=origin.reshape(3, 1))
+    coarse = _coarse_volume(origin, cfg)
     for frame, pose in zip(frames, poses, strict=True):
         extrinsic = np.linalg.inv(pose)
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(masked_depth(frame, pose, box))))
@@ -146,3 +186,44 @@ def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed, cf
     points, normals = points[inside], normals[inside]
     order = np.lexsort(points.T[::-1])   # Open3D's hash map returns blocks in a thread-dependent order
     return Fusion(points[order], normals[order], VgnGrid(vgn_grid(coarse, cfg.vgn_resolution), origin, vgn_voxel))
+
+
+def vgn_from_points(points: np.ndarray, origin: np.ndarray, cfg: FusionConfig, cell_m: float = 0.0015) -> VgnGrid:
+    """VGN's grid of the cube at ``origin`` from a point cloud (world frame, z up), when there are no
+    depth images to integrate.
+
+    Each voxel centre's value is ``(clip(s d / trunc, -1, 1) + 1) / 2`` with ``d`` its distance to the
+    nearest point and ``s`` its side of the visible surface: -1 below the highest point of its column
+    (a ``cell_m`` height map, so under a cap is inside, as a camera above would fuse it), +1 above;
+    0 (unobserved) farther than the truncation distance, and |tsdf| >= 0.98 is dropped as Open3D's
+    ``extract_voxel_grid`` does. No normals are needed, so their orientation cannot flip a sign."""
+    from scipy.spatial import cKDTree
+
+    res = cfg.vgn_resolution
+    voxel = cfg.vgn_size_m / res
+    trunc = cfg.vgn_trunc_voxels * voxel
+    origin = np.asarray(origin, dtype=float)
+    grid = np.zeros((res, res, res), dtype=np.float32)
+    lo, hi = origin - trunc, origin + cfg.vgn_size_m + trunc
+    pts = points[np.all((points >= lo) & (points <= hi), axis=1)]
+    if len(pts) == 0:
+        return VgnGrid(grid, origin, voxel)
+    centres = origin + voxel * (np.stack(np.meshgrid(*(np.arange(res),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+                                + 0.5)
+    d, _ = cKDTree(pts).query(centres, distance_upper_bound=trunc)
+    near = np.isfinite(d)
+    # Column heights: the highest point per cell, empty cells filled from their neighbours.
+    n_cells = int(np.ceil((cfg.vgn_size_m + 2 * trunc) / cell_m)) + 1
+    ij = np.clip(np.floor((pts[:, :2] - lo[:2]) / cell_m).astype(int), 0, n_cells - 1)
+    top = np.full((n_cells, n_cells), -np.inf)
+    np.maximum.at(top, (ij[:, 0], ij[:, 1]), pts[:, 2])
+    for _ in range(3):
+        top = np.where(np.isfinite(top), top, ndimage.maximum_filter(top, size=3))
+    cij = np.clip(np.floor((centres[near, :2] - lo[:2]) / cell_m).astype(int), 0, n_cells - 1)
+    column = top[cij[:, 0], cij[:, 1]]
+    sign = np.where(centres[near, 2] > column, 1.0, -1.0)
+    tsdf = np.clip(sign * d[near] / trunc, -1.0, 1.0)
+    values = np.zeros(len(centres))
+    keep = np.abs(tsdf) < 0.98
+    values[np.flatnonzero(near)[keep]] = (tsdf[keep] + 1.0) * 0.5
+    return VgnGrid(values.reshape(res, res, res).astype(np.float32), origin, voxel)

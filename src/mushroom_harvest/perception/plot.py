@@ -71,3 +71,56 @@ def plot_detections(points: np.ndarray, detections: Sequence[Detection], path: s
     fig.tight_layout()
     fig.savefig(str(path), dpi=130)
     plt.close(fig)
+
+
+def plot_top_side(points: np.ndarray, detections: Sequence[Detection], path: str | Path,
+                  truth: Scene | None = None, region: tuple[np.ndarray, float] | None = None,
+                  seed: int = 0) -> None:
+    """``detect``'s picture, in the bed frame (casing z = 0, z up): a top view (x, y) and a side
+    view (x, z) of the cloud coloured by height, every detection numbered (its index in
+    detections.json) with its cap circle (the rim) and its axis; true apexes as crosses; the VGN
+    cube's outline (``region``: origin and edge) in the top view."""
+    rng = np.random.default_rng(seed)
+    pts = points if len(points) <= MAX_POINTS else points[rng.choice(len(points), MAX_POINTS, replace=False)]
+    span_x = float(np.ptp(pts[:, 0])) if len(pts) else 0.3
+    span_y = float(np.ptp(pts[:, 1])) if len(pts) else 0.3
+    width = 14.0
+    fig, (top, side) = plt.subplots(2, 1, figsize=(width, width * (span_y / max(span_x, 1e-9)) * 0.55 + 3.5),
+                                    gridspec_kw={"height_ratios": [max(span_y, 1e-3) / max(span_x, 1e-3) * 2.2, 1.0]})
+    z_mm = 1e3 * pts[:, 2]
+    sc = top.scatter(1e3 * pts[:, 0], 1e3 * pts[:, 1], c=z_mm, s=0.3, cmap="viridis", rasterized=True)
+    side.scatter(1e3 * pts[:, 0], z_mm, c=z_mm, s=0.2, cmap="viridis", rasterized=True)
+    fs = 8 if len(detections) < 30 else 6
+    for i, d in enumerate(detections):
+        rim = 1e3 * _rim(d)
+        a = 1e3 * d.apex
+        tip = 1e3 * (d.apex + 0.015 * d.axis)
+        foot = 1e3 * (d.apex - 0.75 * d.cap_height * d.axis)   # the rim circle's centre
+        for ax, (u, v) in ((top, (0, 1)), (side, (0, 2))):
+            ax.plot(rim[:, u], rim[:, v], color="crimson", lw=1.0)
+            ax.plot([foot[u], tip[u]], [foot[v], tip[v]], color="crimson", lw=0.9)
+            ax.plot(a[u], a[v], "o", color="crimson", ms=2.5)
+            ax.annotate(str(i), (a[u], a[v]), xytext=(4, 4), textcoords="offset points", fontsize=fs,
+                        bbox={"boxstyle": "round,pad=0.12", "fc": "white", "ec": "none", "alpha": 0.8})
+    if truth is not None and truth.mushrooms:
+        gt = 1e3 * np.array([m.apex for m in truth.mushrooms])
+        top.plot(gt[:, 0], gt[:, 1], "x", color="white", ms=5, mew=1.2, label="true apex")
+        side.plot(gt[:, 0], gt[:, 2], "x", color="black", ms=4, mew=1.0)
+        top.legend(loc="upper right", fontsize=8, facecolor="0.5")
+    if region is not None:
+        o, size = 1e3 * np.asarray(region[0]), 1e3 * region[1]
+        top.plot([o[0], o[0] + size, o[0] + size, o[0], o[0]], [o[1], o[1], o[1] + size, o[1] + size, o[1]],
+                 "--", color="orange", lw=1.2, label="VGN cube (tsdf.npy)")
+        top.legend(loc="upper right", fontsize=8, facecolor="0.5")
+    top.set_aspect("equal")
+    side.set_aspect("equal")
+    top.set_xlabel("x (mm, bed frame)")
+    top.set_ylabel("y (mm)")
+    side.set_xlabel("x (mm)")
+    side.set_ylabel("z (mm, above the casing plane)")
+    top.set_title(f"top view: {len(detections)} detections (number, cap circle, axis)")
+    side.set_title("side view (looking along +y)")
+    fig.colorbar(sc, ax=top, label="z (mm)", shrink=0.8)
+    fig.tight_layout()
+    fig.savefig(str(path), dpi=120)
+    plt.close(fig)
