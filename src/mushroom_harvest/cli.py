@@ -143,6 +143,12 @@ from .perception.commands import scan_cmd  # noqa: E402
 
 cli.add_command(scan_cmd)
 
+from .grasping.commands import grasp_cmd, grasp_data_cmd, train_vgn_cmd  # noqa: E402
+
+cli.add_command(grasp_cmd)
+cli.add_command(grasp_data_cmd)
+cli.add_command(train_vgn_cmd)
+
 from .perception.detect import detect_cmd  # noqa: E402
 
 cli.add_command(detect_cmd)

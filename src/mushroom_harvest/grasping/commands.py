@@ -1,0 +1,107 @@
+"""``mushroom-harvest grasp``, ``grasp-data`` and ``train-vgn``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from ..config import Config, ConfigError, load_config
+from ..scene import load_scene
+from . import DETECTORS, make_detector, select_target
+
+
+def grasps_json(grasps, selection) -> dict[str, object]:  # type: ignore[no-untyped-def]
+    """``{"grasps": [...], "target": {"mushroom_index": i, "grasp_index": j} or null}``."""
+    target = None if selection is None else {"mushroom_index": selection.mushroom_index,
+                                             "grasp_index": selection.grasp_index}
+    return {"grasps": [g.to_dict() for g in grasps], "target": target}
+
+
+@click.command("grasp")
+@click.option("--scene", "scene_path", type=click.Path(dir_okay=False), required=True, help="bed file (.yaml/.json)")
+@click.option("--detector", type=click.Choice(DETECTORS), default="analytic", show_default=True,
+              help="analytic: top-down across each detected cap; vgn: the network on the TSDF")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
+              help="VGN checkpoint (default: the shipped one)")
+@click.option("--seed", type=int, default=0, show_default=True, help="seed of the scan's noise and pose errors")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None, help="parameters (YAML)")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="output folder")
+def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int, config_path: str | None,
+              out: str) -> None:
+    """Scan a bed, detect grasps and choose the target (Algorithm 1 lines 2-6).
+
+    Writes DIR/grasps.json (ranked grasps and the target), DIR/detections.json (the perception's
+    detections, which the target's mushroom_index indexes), DIR/target.json (why that target)
+    and DIR/grasps.png (the grasps over the point cloud)."""
+    from ..perception.commands import scan_scene
+    from .plot import plot_grasps
+
+    scene = load_scene(scene_path)
+    cfg = load_config(config_path)
+    det = make_detector(detector, checkpoint, cfg)
+    result = scan_scene(scene, seed=seed)
+    grasps = det.detect(result.fusion, result.detections)
+    sel = select_target(grasps, result.detections)
+    o = Path(out)
+    o.mkdir(parents=True, exist_ok=True)
+    (o / "grasps.json").write_text(json.dumps(grasps_json(grasps, sel), indent=2))
+    (o / "detections.json").write_text(json.dumps({"mushrooms": [d.to_dict() for d in result.detections]}, indent=2))
+    (o / "target.json").write_text(json.dumps(None if sel is None else sel.to_dict(), indent=2))
+    plot_grasps(result.fusion.points, result.detections, grasps, o / "grasps.png",
+                None if sel is None else (sel.mushroom_index, sel.grasp_index),
+                title=f"{scene_path}: {detector}, {len(grasps)} grasps")
+    click.echo(f"{len(result.detections)} mushrooms detected, {len(grasps)} grasps ({detector})")
+    click.echo("no grasp matches a detected mushroom" if sel is None else f"target: {sel.reason}")
+    click.echo(f"wrote {out}/grasps.json, detections.json, target.json, grasps.png")
+
+
+@click.command("grasp-data")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="data folder (resumed if present)")
+@click.option("--scenes", type=int, default=300, show_default=True, help="generated beds")
+@click.option("--points", type=int, default=32, show_default=True, help="surface points per bed")
+@click.option("--yaws", type=int, default=6, show_default=True, help="rotations tried per point")
+@click.option("--max-mushrooms", type=int, default=10, show_default=True)
+@click.option("--workers", type=int, default=2, show_default=True, help="processes (one scene each at a time)")
+@click.option("--seed", type=int, default=0, show_default=True)
+def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms: int, workers: int, seed: int) -> None:
+    """Label grasps by simulated close-and-lift trials on generated beds (VGN's recipe)."""
+    from .data import DataRecipe, generate
+
+    if workers < 1:
+        raise ConfigError(f"--workers = {workers}: must be >= 1")
+    recipe = DataRecipe(scenes=scenes, points=points, yaws=yaws, max_mushrooms=max_mushrooms)
+    r = generate(out, recipe, seed=seed, workers=workers, cfg=Config(), progress=click.echo)
+    click.echo(f"{r['generated']} scenes generated, {r['skipped']} already present, {r['wall_s']:.0f} s")
+
+
+@click.command("train-vgn")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), required=True, help="grasp data folder")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="checkpoint to write (.pt)")
+@click.option("--epochs", type=int, default=40, show_default=True)
+@click.option("--batch-scenes", type=int, default=4, show_default=True, help="grids per batch (all their labels)")
+@click.option("--lr", type=float, default=1e-3, show_default=True)
+@click.option("--width-scale", type=float, default=1.0, show_default=True,
+              help="filter counts relative to VGN's (1.0: the full 313k-parameter network)")
+@click.option("--val-fraction", type=float, default=0.1, show_default=True)
+@click.option("--augment/--no-augment", default=True, show_default=True, help="random 90-deg rotations about z")
+@click.option("--free-negatives", type=int, default=32, show_default=True,
+              help="free-space failures added per grid (0: VGN's labels only)")
+@click.option("--device", default="cpu", show_default=True, help="cpu or cuda[:N]")
+@click.option("--threads", type=int, default=0, show_default=True, help="torch CPU threads (0: torch's default)")
+@click.option("--seed", type=int, default=0, show_default=True)
+def train_vgn_cmd(data_dir: str, out: str, epochs: int, batch_scenes: int, lr: float, width_scale: float,
+                  val_fraction: float, augment: bool, free_negatives: int, device: str, threads: int,
+                  seed: int) -> None:
+    """Train VGN on grasp data; the checkpoint keeps the best validation epoch."""
+    from .train import TrainSettings, train
+
+    s = TrainSettings(epochs=epochs, batch_scenes=batch_scenes, lr=lr, val_fraction=val_fraction,
+                      width_scale=width_scale, augment=augment, seed=seed, device=device, threads=threads,
+                      free_negatives=free_negatives)
+    r = train(data_dir, out, s, progress=click.echo)
+    last = r["history"][r["best_epoch"] - 1]
+    click.echo(f"wrote {out}: {r['parameters']} parameters, {r['train_labels']} training labels "
+               f"({r['train_positives']} successes) from {r['train_scenes']} scenes, best epoch {r['best_epoch']} "
+               f"(val loss {last.get('val_loss', float('nan')):.4f}), {r['wall_s']:.0f} s")
