@@ -113,22 +113,18 @@ def sim_cmd(config_path: str | None, scene_path: str | None, target: int | None,
 
 @cli.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
-@click.option("--samples", type=int, default=None, help="MPPI samples (default 60, Table III)")
-def demo_cmd(out: str, samples: int | None) -> None:
-    """The main job. Until the harvesting loop lands: MPPI plans the uprooting of one mushroom at
-    the realistic cap friction 0.3 (the bend must emerge), rendered to OUT/plan.mp4 with its
-    plots; then the scripted model demo (OUT/sim.mp4)."""
-    from .planning.commands import plan_cmd
-    from .sim.demo import run_scripted_demo
+@click.option("--samples", type=click.IntRange(1, 100000), default=None, help="MPPI samples (default 60, Table III)")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--video/--no-video", default=True, show_default=True)
+def demo_cmd(out: str, samples: int | None, seed: int, video: bool) -> None:
+    """The main job: the whole harvesting loop (Algorithm 1) on the bed shipped with the package.
+    Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome)
+    and OUT/harvest.mp4 (the real-world run)."""
+    from .harvest_commands import _config, _echo_summary, demo_scene, run_harvest
 
-    Path(out).mkdir(parents=True, exist_ok=True)
-    args = ["--friction", "0.3", "--video", "--out", out]
-    if samples is not None:
-        args += ["--samples", str(samples)]
-    plan_cmd.main(args, standalone_mode=False)
-    result = run_scripted_demo(None, None, None, None, str(Path(out) / "sim.mp4"), str(Path(out) / "sim.png"))
-    click.echo("scripted model demo: " + result.summary())
-    click.echo(f"wrote {out}/plan.json, plan.png, plan.mp4, sim.mp4, sim.png")
+    cfg = _config(None, samples, None)
+    summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo")
+    _echo_summary(summary, out)
 
 
 from .planning.commands import abtest_cmd, plan_cmd  # noqa: E402
@@ -148,6 +144,11 @@ from .grasping.commands import grasp_cmd, grasp_data_cmd, train_vgn_cmd  # noqa:
 cli.add_command(grasp_cmd)
 cli.add_command(grasp_data_cmd)
 cli.add_command(train_vgn_cmd)
+
+from .harvest_commands import eval_cmd, harvest_cmd  # noqa: E402
+
+cli.add_command(harvest_cmd)
+cli.add_command(eval_cmd)
 
 from .perception.detect import detect_cmd  # noqa: E402
 

@@ -8,7 +8,8 @@ joint segments the real arm can follow.
     close     squeeze with the plan's initial grip and let it settle, as the master did
     uproot    the plan's waypoints interpolated (straight lines, slerp) at the plan's own times,
               with the plan's grip-force profile
-    lift      straight up to ``lift_clear_m`` above the casing, holding the last grip
+    lift      straight up to ``lift_clear_m`` above the casing (and clear of every other cap),
+              holding the plan's last grip or the plan's initial grip, whichever is larger
     retreat   RRT-Connect to the drop-off pose above the bin, the mushroom in the hand
     drop      open the hand and wait for the mushroom to fall
     park      RRT-Connect back out of the camera's view for the next scan
@@ -110,7 +111,7 @@ def _no_jumps(path: np.ndarray, what: str) -> None:
 
 
 def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.ndarray, orientation: np.ndarray,
-                   cfg: Config, opening_m: float | None, what: str) -> Segment:
+                   cfg: Config, opening_m: float | None, what: str, margin_m: float | None = None) -> Segment:
     """A straight TCP line at fixed orientation, IK-tracked from ``q0``, collision-checked and timed."""
     length = float(np.linalg.norm(end - start))
     n = max(2, int(np.ceil(length / CARTESIAN_STEP_M)) + 1)
@@ -120,7 +121,7 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
     path = np.array(qs)
     _no_jumps(path, what)
     for q in path[:: max(1, n // 20)]:
-        hits = model.collisions(q, opening_m)
+        hits = model.collisions(q, opening_m, margin_m)
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
@@ -221,14 +222,18 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
     lift_p = np.array([end_p[0], end_p[1], lift_z])
     model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
     model.ignored = {target.id}
-    segments.append(cartesian_line(model, q_up[-1], end_p, lift_p, end_q, cfg, None, "lift"))
+    # it starts where the plan left the hand, next to the neighbours: contact-free is the test
+    segments.append(cartesian_line(model, q_up[-1], end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0))
     model.carry(target)
-    segments[-1].grip_N = np.full(len(segments[-1].t), grip[-1])
+    # carry with the plan's last grip, but never less than the grip the plan started from (the
+    # plan may relax the grip once the cap hangs still; the arm's transport shakes it more)
+    hold = max(float(grip[-1]), plan.initial_grip_N)
+    segments[-1].grip_N = np.full(len(segments[-1].t), hold)
     yaw = float(Rotation.from_quat(end_q).as_euler("xyz")[2])
     drop_tcp = np.array([h.drop_x_m, h.drop_y_m, model.bed.casing_height + h.drop_z_m])
     q_drop = model.ik(drop_tcp, top_down(drop_tcp, yaw).orientation, segments[-1].q[-1], restarts=4)
     segments.append(free_move(model, segments[-1].q[-1], q_drop, cfg, "retreat", None))
-    segments[-1].grip_N = np.full(len(segments[-1].t), grip[-1])
+    segments[-1].grip_N = np.full(len(segments[-1].t), hold)
     model.carry(None)
     segments.append(Segment("drop", np.array([0.0, 1e-3]), np.stack([q_drop] * 2), np.zeros((2, 7)),
                             open_to_m=cfg.gripper.max_opening_m, hold_s=DROP_WAIT_S))

@@ -60,6 +60,7 @@ class ExecutionLog:
     sim_s: float = 0.0
     peak_grip_N: dict[int, float] = field(default_factory=dict)   # per mushroom id, fingers on its cap
     detached: list[int] = field(default_factory=list)             # ids whose root failed
+    detach_time_s: dict[int, float] = field(default_factory=dict)  # and when (simulation clock)
     max_tracking_error_rad: float = 0.0
     grip_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, grip on the watched cap)
 
@@ -128,6 +129,8 @@ class RealWorld:
             if log is None:
                 continue
             log.detached.extend(freed)
+            for i in freed:
+                log.detach_time_s[i] = self.sim.time_s
             if k % per_control == 0:
                 self._record(log, watch)
             if frame is not None:

@@ -1,0 +1,186 @@
+"""``mushroom-harvest harvest``, ``eval`` and the ``demo``: Algorithm 1 from the command line."""
+
+from __future__ import annotations
+
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import click
+
+from .config import Config, ConfigError, load_config
+from .scene import Scene, generate_bed, load_scene
+
+DEMO_BED = "demo_bed.yaml"
+
+
+def demo_scene() -> Scene:
+    """The bed shipped with the package for ``mushroom-harvest demo``."""
+    with resources.as_file(resources.files("mushroom_harvest") / "data" / DEMO_BED) as path:
+        return load_scene(path)
+
+
+def _config(config_path: str | None, samples: int | None, detector: str | None) -> Config:
+    cfg = load_config(config_path) if config_path else Config()
+    if samples is not None:
+        cfg = cfg.replace(mppi={"samples": samples})
+    if detector is not None:
+        cfg = cfg.replace(harvest={"detector": detector})
+    return cfg
+
+
+def run_harvest(scene: Scene, cfg: Config, out: Path, seed: int, video: bool, workers: int | None,
+                label: str = "harvest") -> dict[str, Any]:
+    """The loop with a live status line; writes summary.json, report.html, harvest.mp4 into ``out``."""
+    from rich.console import Console
+
+    from .pipeline import harvest
+    from .report.harvest import write_json, write_report
+
+    out.mkdir(parents=True, exist_ok=True)
+    console = Console(stderr=True)
+    t0 = time.perf_counter()
+    with console.status(f"[bold]{label}: starting") as status:
+        def note(msg: str) -> None:
+            status.update(f"[bold]{label}[/bold] ({time.perf_counter() - t0:.0f} s): {msg}")
+            if msg.endswith(("harvested", "not detached", "lost")) or "unreachable" in msg:
+                console.log(msg)
+
+        result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers)
+    summary = result.summary()
+    summary["seed"] = seed
+    write_json(out / "summary.json", summary)
+    video_name = None
+    if video and result.frames:
+        from .pipeline import VIDEO_PERIOD_S
+        from .report.video import write_video
+
+        write_video(out / "harvest.mp4", result.frames, fps=1.0 / VIDEO_PERIOD_S)
+        video_name = "harvest.mp4"
+    write_report(summary, out, video_name)
+    return summary
+
+
+def _echo_summary(summary: dict[str, Any], out: str) -> None:
+    t = summary["time_per_mushroom_s"]
+    click.echo(f"harvested {summary['harvested']}/{len(summary['mushrooms'])} in {summary['picks']} picks; "
+               f"success rate {summary['success_rate']:.0%}, bruise rate {summary['bruise_rate']:.0%}, "
+               f"collateral {summary['collateral_detached']}; {t['total']:.1f} s per mushroom "
+               f"({t['computation']:.1f} s computing, {t['robot_motion']:.1f} s robot); wall {summary['wall_s']:.0f} s")
+    click.echo(f"wrote {out}/summary.json, report.html" + (", harvest.mp4" if Path(out, "harvest.mp4").exists()
+                                                           else ""))
+
+
+_common = [
+    click.option("--seed", type=int, default=0, show_default=True,
+                 help="seed of the true parameters, the camera noise and the planners"),
+    click.option("--samples", type=click.IntRange(1, 100000), default=None, help="MPPI samples K (default 60)"),
+    click.option("--detector", type=click.Choice(["analytic", "vgn"]), default=None,
+                 help="grasp detector (default: config harvest.detector)"),
+    click.option("--workers", type=int, default=None, help="rollout processes (default: one per core)"),
+    click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None),
+]
+
+
+def common(f):  # type: ignore[no-untyped-def]
+    for option in reversed(_common):
+        f = option(f)
+    return f
+
+
+@click.command("harvest")
+@click.option("--scene", "scene_path", type=click.Path(dir_okay=False), required=True, help="bed file (.yaml/.json)")
+@click.option("--video/--no-video", default=True, show_default=True, help="render the real-world run")
+@common
+@click.option("--out", type=click.Path(file_okay=False), required=True)
+def harvest_cmd(scene_path: str, video: bool, seed: int, samples: int | None, detector: str | None,
+                workers: int | None, config_path: str | None, out: str) -> None:
+    """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left."""
+    cfg = _config(config_path, samples, detector)
+    summary = run_harvest(load_scene(scene_path), cfg, Path(out), seed, video, workers)
+    _echo_summary(summary, out)
+
+
+@click.command("eval")
+@click.option("--beds", type=click.IntRange(1, 10000), default=5, show_default=True, help="generated beds")
+@click.option("--min-mushrooms", type=click.IntRange(1, 100), default=5, show_default=True)
+@click.option("--max-mushrooms", type=click.IntRange(1, 100), default=12, show_default=True)
+@click.option("--singles/--clusters", default=False, help="one mushroom per bed instead of clustered beds of 5-12")
+@common
+@click.option("--out", type=click.Path(file_okay=False), required=True)
+def eval_cmd(beds: int, min_mushrooms: int, max_mushrooms: int, singles: bool, seed: int, samples: int | None,
+             detector: str | None, workers: int | None, config_path: str | None, out: str) -> None:
+    """The harvesting loop over generated beds, aggregated (success, bruises, collateral, time split)."""
+    if min_mushrooms > max_mushrooms:
+        raise ConfigError(f"--min-mushrooms {min_mushrooms} > --max-mushrooms {max_mushrooms}")
+    cfg = _config(config_path, samples, detector)
+    agg = evaluate_beds(cfg, beds, seed, Path(out), singles, min_mushrooms, max_mushrooms, workers,
+                        lambda summary, folder: _echo_summary(summary, str(folder)))
+    click.echo(f"{agg['mushrooms']} mushrooms on {beds} beds: success {agg['success_rate']:.1%}, harvested "
+               f"{agg['harvest_rate']:.1%}, bruised {agg['bruise_rate']:.1%}, collateral {agg['collateral_rate']:.1%} "
+               f"of neighbours; {agg['time_per_mushroom_s']['total']:.1f} s per mushroom; wrote {out}/eval.json, "
+               "eval.png")
+
+
+def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool = False, min_mushrooms: int = 5,
+                  max_mushrooms: int = 12, workers: int | None = None,
+                  echo: Any = None) -> dict[str, Any]:
+    """Harvest ``beds`` generated beds (bed b: seed ``seed * 1000 + b``, true parameters perturbed with
+    the same seed); write each bed's run folder, ``eval.json`` and ``eval.png`` under ``root``."""
+    import numpy as np
+
+    from .report.harvest import plot_eval, write_json
+
+    rng = np.random.default_rng(seed)
+    per_bed = []
+    for b in range(beds):
+        n = 1 if singles else int(rng.integers(min_mushrooms, max_mushrooms + 1))
+        bed_seed = seed * 1000 + b
+        scene = generate_bed(n, bed_seed, cluster_probability=0.0) if singles else generate_bed(n, bed_seed)
+        folder = root / f"bed_{b:03d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        scene.save(folder / "bed.yaml")
+        summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}")
+        summary["bed"] = b
+        per_bed.append(summary)
+        if echo is not None:
+            echo(summary, folder)
+    agg = aggregate(per_bed)
+    agg.update({"beds": beds, "seed": seed, "singles": singles, "samples": cfg.mppi.samples,
+                "horizon": cfg.mppi.horizon, "detector": cfg.harvest.detector})
+    write_json(root / "eval.json", agg)
+    plot_eval(per_bed, root / "eval.png")
+    return agg
+
+
+def aggregate(per_bed: list[dict[str, Any]]) -> dict[str, Any]:
+    """Totals over beds: rates per mushroom, collateral per neighbour, mean time per harvested mushroom."""
+    ms = [m for b in per_bed for m in b["mushrooms"]]
+    n = len(ms)
+    harvested = sum(m["harvested"] for m in ms)
+    neighbours = sum(max(len(b["mushrooms"]) - 1, 0) for b in per_bed)
+    collateral = sum(b["collateral_detached"] for b in per_bed)
+    split: dict[str, float] = {}
+    robot = compute = 0.0
+    for b in per_bed:
+        h = max(b["harvested"], 1)
+        t = b["time_per_mushroom_s"]
+        robot += t["robot_motion"] * h
+        compute += t["computation"] * h
+        for k, v in t["split"].items():
+            split[k] = split.get(k, 0.0) + v * h
+    hv = max(harvested, 1)
+    return {
+        "mushrooms": n, "harvested": harvested,
+        "success_rate": sum(m["harvested"] and not m["bruised"] for m in ms) / n if n else 0.0,
+        "harvest_rate": harvested / n if n else 0.0,
+        "bruise_rate": sum(m["bruised"] for m in ms) / n if n else 0.0,
+        "collateral_detached": collateral, "neighbours": neighbours,
+        "collateral_rate": collateral / neighbours if neighbours else 0.0,
+        "time_per_mushroom_s": {"computation": compute / hv, "robot_motion": robot / hv,
+                                "total": (compute + robot) / hv, "split": {k: v / hv for k, v in split.items()}},
+        "wall_s": sum(b["wall_s"] for b in per_bed),
+        "per_bed": [{k: b[k] for k in ("bed", "success_rate", "harvested", "collateral_detached", "wall_s")}
+                    | {"mushrooms": len(b["mushrooms"])} for b in per_bed],
+    }
