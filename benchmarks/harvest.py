@@ -3,7 +3,7 @@
 Singles (one well-separated mushroom per bed) and clustered beds of 5-12 mushrooms, each bed
 harvested until empty; success = harvested without bruising. Writes
 benchmarks/results/harvest.json with both aggregates beside the anchors, and the run folders
-(reports, per-bed summaries) under runs/benchmark_harvest/.
+(reports, per-bed summaries) under runs/benchmark_harvest/seedS/.
 
     .venv/bin/python benchmarks/harvest.py [--singles 20] [--clusters 4] [--samples 60] [--seed 0]
 """
@@ -37,7 +37,7 @@ def main() -> None:
     cfg = Config()
     if args.samples or args.horizon:
         cfg = cfg.replace(mppi={k: v for k, v in (("samples", args.samples), ("horizon", args.horizon)) if v})
-    runs = Path("runs") / "benchmark_harvest"   # the per-bed run folders and reports (not committed)
+    runs = Path("runs") / "benchmark_harvest" / f"seed{args.seed}"   # per-bed run folders, reports (not committed)
     t0 = time.perf_counter()
     result = {"config": {"samples": cfg.mppi.samples, "horizon": cfg.mppi.horizon,
                          "plan_yield_factor": cfg.harvest.plan_yield_factor, "detector": cfg.harvest.detector,
