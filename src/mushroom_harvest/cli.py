@@ -120,11 +120,11 @@ def demo_cmd(out: str, samples: int | None, seed: int, video: bool) -> None:
     """The main job: the whole harvesting loop (Algorithm 1) on the bed shipped with the package.
     Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome)
     and OUT/harvest.mp4 (the real-world run)."""
-    from .harvest_commands import _config, _echo_summary, demo_scene, run_harvest
+    from .harvest_commands import configured, demo_scene, echo_summary, run_harvest
 
-    cfg = _config(None, samples, None)
+    cfg = configured(None, samples, None)
     summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo")
-    _echo_summary(summary, out)
+    echo_summary(summary, out)
 
 
 from .planning.commands import abtest_cmd, plan_cmd  # noqa: E402

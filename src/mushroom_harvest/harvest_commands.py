@@ -21,7 +21,7 @@ def demo_scene() -> Scene:
         return load_scene(path)
 
 
-def _config(config_path: str | None, samples: int | None, detector: str | None) -> Config:
+def configured(config_path: str | None, samples: int | None, detector: str | None) -> Config:
     cfg = load_config(config_path) if config_path else Config()
     if samples is not None:
         cfg = cfg.replace(mppi={"samples": samples})
@@ -62,7 +62,7 @@ def run_harvest(scene: Scene, cfg: Config, out: Path, seed: int, video: bool, wo
     return summary
 
 
-def _echo_summary(summary: dict[str, Any], out: str) -> None:
+def echo_summary(summary: dict[str, Any], out: str) -> None:
     t = summary["time_per_mushroom_s"]
     click.echo(f"harvested {summary['harvested']}/{len(summary['mushrooms'])} in {summary['picks']} picks; "
                f"success rate {summary['success_rate']:.0%}, bruise rate {summary['bruise_rate']:.0%}, "
@@ -97,9 +97,9 @@ def common(f):  # type: ignore[no-untyped-def]
 def harvest_cmd(scene_path: str, video: bool, seed: int, samples: int | None, detector: str | None,
                 workers: int | None, config_path: str | None, out: str) -> None:
     """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left."""
-    cfg = _config(config_path, samples, detector)
+    cfg = configured(config_path, samples, detector)
     summary = run_harvest(load_scene(scene_path), cfg, Path(out), seed, video, workers)
-    _echo_summary(summary, out)
+    echo_summary(summary, out)
 
 
 @click.command("eval")
@@ -114,9 +114,9 @@ def eval_cmd(beds: int, min_mushrooms: int, max_mushrooms: int, singles: bool, s
     """The harvesting loop over generated beds, aggregated (success, bruises, collateral, time split)."""
     if min_mushrooms > max_mushrooms:
         raise ConfigError(f"--min-mushrooms {min_mushrooms} > --max-mushrooms {max_mushrooms}")
-    cfg = _config(config_path, samples, detector)
+    cfg = configured(config_path, samples, detector)
     agg = evaluate_beds(cfg, beds, seed, Path(out), singles, min_mushrooms, max_mushrooms, workers,
-                        lambda summary, folder: _echo_summary(summary, str(folder)))
+                        lambda summary, folder: echo_summary(summary, str(folder)))
     click.echo(f"{agg['mushrooms']} mushrooms on {beds} beds: success {agg['success_rate']:.1%}, harvested "
                f"{agg['harvest_rate']:.1%}, bruised {agg['bruise_rate']:.1%}, collateral {agg['collateral_rate']:.1%} "
                f"of neighbours; {agg['time_per_mushroom_s']['total']:.1f} s per mushroom; wrote {out}/eval.json, "

@@ -89,7 +89,6 @@ class HarvestResult:
         n = len(self.mushrooms)
         harvested = sum(m["harvested"] for m in self.mushrooms)
         bruised = sum(m["bruised"] for m in self.mushrooms)
-        done = [p for p in self.picks if p.harvested]
         split: dict[str, float] = {}
         for p in self.picks:
             for k, v in p.times_s.items():
@@ -113,7 +112,6 @@ class HarvestResult:
                 "total": round((compute + robot) / max(harvested, 1), 3),
                 "split": per,
             },
-            "harvested_first_pass": len({p.true_id for p in done if p.index < len(self.mushrooms)}),
             "pick_log": [p.to_json() for p in self.picks],
         }
 
@@ -136,7 +134,7 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
     from .perception.camera import SimulatedDepthCamera
     from .perception.commands import perceive
     from .planning.planner import plan_uprooting
-    from .planning.uproot import WorkerError, grip_point
+    from .planning.uproot import grip_point
     from .real2sim import hand_yaw, scene_from_detections
     from .robot.world import ExecutionLog, RealWorld, perturb_materials
     from .sim.render import OrbitCamera
@@ -234,8 +232,6 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
                 pick.times_s["plan"] = time.perf_counter() - t0
                 pick.status, pick.reason = "plan failed", str(exc)
                 continue
-            except WorkerError:
-                raise
             pick.times_s["plan"] = time.perf_counter() - t0
             pick.plan = {k2: v for k2, v in plan.to_json().items() if k2 != "timing_s"}
             if out is not None:
