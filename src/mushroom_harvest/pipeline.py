@@ -134,7 +134,7 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
     from .perception.camera import SimulatedDepthCamera
     from .perception.commands import perceive
     from .planning.planner import plan_uprooting
-    from .planning.uproot import grip_point
+    from .planning.uproot import grasp_opening_m, grip_command_N, grip_point
     from .real2sim import hand_yaw, scene_from_detections
     from .robot.world import ExecutionLog, RealWorld, perturb_materials
     from .sim.render import OrbitCamera
@@ -214,52 +214,52 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
             yaw = hand_yaw(selection.grasp.orientation)
             master = scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw)
             spec = master.mushrooms[selection.mushroom_index]
-            try:
-                with ArmModel(cfg, world.base, scene.bed, master.mushrooms) as model:
-                    yaw = grasp_yaw(model, grip_point(spec), yaw, world.arm.q(), spec.cap_diameter + 0.01,
-                                    spec.id, h.approach_height_m)
-            except UnreachableError as exc:
-                pick.status, pick.reason = "unreachable", str(exc)
-                continue
-            master = scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw)
-            # line 8: MPPI
-            note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
-            t0 = time.perf_counter()
-            try:
-                plan = plan_uprooting(master, selection.mushroom_index, plan_cfg_for(held), seed=seed * 1000 + k,
-                                      workers=n_workers)
-            except ConfigError as exc:
+            # one model of the perceived cell for the yaw and the motion (the target's yaw about its
+            # own axis does not change its collision cylinder)
+            with ArmModel(cfg, world.base, scene.bed, master.mushrooms) as model:
+                try:
+                    yaw = grasp_yaw(model, grip_point(spec), yaw, world.arm.q(), grasp_opening_m(spec), spec.id,
+                                    h.approach_height_m)
+                except UnreachableError as exc:
+                    pick.status, pick.reason = "unreachable", str(exc)
+                    continue
+                master = scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw)
+                target_spec = master.mushrooms[selection.mushroom_index]
+                # line 8: MPPI
+                note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
+                t0 = time.perf_counter()
+                try:
+                    plan = plan_uprooting(master, selection.mushroom_index, plan_cfg_for(held),
+                                          seed=seed * 1000 + k, workers=n_workers)
+                except ConfigError as exc:
+                    pick.times_s["plan"] = time.perf_counter() - t0
+                    pick.status, pick.reason = "plan failed", str(exc)
+                    continue
                 pick.times_s["plan"] = time.perf_counter() - t0
-                pick.status, pick.reason = "plan failed", str(exc)
-                continue
-            pick.times_s["plan"] = time.perf_counter() - t0
-            pick.plan = {k2: v for k2, v in plan.to_json().items() if k2 != "timing_s"}
-            if out is not None:
-                from .planning.commands import write_plan
+                pick.plan = {k2: v for k2, v in plan.to_json().items() if k2 != "timing_s"}
+                if out is not None:
+                    from .planning.commands import write_plan
 
-                write_plan(plan, out / f"pick_{k + 1:02d}", video=False)
-                pick.files["plan"] = f"pick_{k + 1:02d}/plan.png"
-            if not plan.detached:
-                pick.status, pick.reason = "plan failed", "the plan did not detach the mushroom in the master"
-                continue
-            # line 9: IK + RRT-Connect
-            note(f"pick {k + 1}: arm motion")
-            t0 = time.perf_counter()
-            actions = np.asarray(plan.log.actions)
-            uproot = UprootPlan(
-                waypoints=plan.waypoints, grip_t_s=np.asarray(plan.log.t_s[:-1]),
-                grip_N=np.clip(actions[:, 6], 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N) * cfg.gripper.f_safe_N,
-                opening_m=float(master.mushrooms[selection.mushroom_index].cap_diameter + 0.01),
-                initial_grip_N=cfg.mppi.initial_grip_N, duration_s=float(plan.log.t_s[-1]))
-            try:
-                with ArmModel(cfg, world.base, scene.bed, master.mushrooms) as model:
-                    segments = pick_segments(model, world.arm.q(), uproot,
-                                             master.mushrooms[selection.mushroom_index], cfg,
+                    write_plan(plan, out / f"pick_{k + 1:02d}", video=False)
+                    pick.files["plan"] = f"pick_{k + 1:02d}/plan.png"
+                if not plan.detached:
+                    pick.status, pick.reason = "plan failed", "the plan did not detach the mushroom in the master"
+                    continue
+                # line 9: IK + RRT-Connect
+                note(f"pick {k + 1}: arm motion")
+                t0 = time.perf_counter()
+                uproot = UprootPlan(
+                    waypoints=plan.waypoints, grip_t_s=np.asarray(plan.log.t_s[:-1]),
+                    grip_N=grip_command_N(np.asarray(plan.log.actions)[:, 6], cfg),
+                    opening_m=grasp_opening_m(target_spec), initial_grip_N=cfg.mppi.initial_grip_N,
+                    duration_s=float(plan.log.t_s[-1]))
+                try:
+                    segments = pick_segments(model, world.arm.q(), uproot, target_spec, cfg,
                                              [s for s in master.mushrooms if s.id != selection.mushroom_index])
-            except UnreachableError as exc:
-                pick.times_s["motion"] = time.perf_counter() - t0
-                pick.status, pick.reason = "unreachable", str(exc)
-                continue
+                except UnreachableError as exc:
+                    pick.times_s["motion"] = time.perf_counter() - t0
+                    pick.status, pick.reason = "unreachable", str(exc)
+                    continue
             pick.times_s["motion"] = time.perf_counter() - t0
             # line 10: execute in the real world
             note(f"pick {k + 1}: executing")

@@ -125,7 +125,7 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
-    t, q, qd = time_dense_path(path, length, cfg.sim.physics_dt_s * 10, h.cartesian_speed_m_s, CARTESIAN_ACCEL_M_S2,
+    t, q, qd = time_dense_path(path, length, cfg.sim.control_dt_s, h.cartesian_speed_m_s, CARTESIAN_ACCEL_M_S2,
                                h.speed_fraction, h.accel_fraction)
     return Segment(what, t, q, qd)
 
@@ -134,7 +134,7 @@ def free_move(model: ArmModel, start: np.ndarray, goal: np.ndarray, cfg: Config,
               opening_m: float | None) -> Segment:
     h = cfg.harvest
     path = plan_joint_path(model, start, goal, h.rrt_time_s, opening_m)
-    t, q, qd = time_joint_path(path, cfg.sim.physics_dt_s * 10, h.speed_fraction, h.accel_fraction)
+    t, q, qd = time_joint_path(path, cfg.sim.control_dt_s, h.speed_fraction, h.accel_fraction)
     return Segment(name, t, q, qd, notes={"rrt_waypoints": float(len(path))})
 
 

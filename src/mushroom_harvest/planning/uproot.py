@@ -65,6 +65,19 @@ QUANTITY_NAMES: tuple[str, ...] = (
 Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
 
 
+GRASP_CLEARANCE_M = 0.01   # the hand opens this much wider than the cap before it closes
+
+
+def grasp_opening_m(spec) -> float:  # type: ignore[no-untyped-def]
+    """Hand opening before closing on ``spec``'s cap."""
+    return float(spec.cap_diameter) + GRASP_CLEARANCE_M
+
+
+def grip_command_N(grip: np.ndarray | float, cfg: Config) -> np.ndarray:
+    """Total squeeze (N) of the action's grip component (units of f_safe, bounded to max_grip_N)."""
+    return np.clip(grip, 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N) * cfg.gripper.f_safe_N
+
+
 def grip_height(spec) -> float:  # type: ignore[no-untyped-def]
     """How far up the stem axis the fingers hold a cap: the middle of its margin band (m)."""
     return spec.stem_height + margin_height(spec.cap_height) / 2.0
@@ -102,10 +115,10 @@ class UprootSim:
         spec = self.mushroom.spec
         yaw = float(Rotation.from_quat(spec.orientation).as_euler("xyz")[2])
         grasp = top_down(grip_point(spec), yaw)
-        if spec.cap_diameter + 0.01 > cfg.gripper.max_opening_m:
+        if grasp_opening_m(spec) > cfg.gripper.max_opening_m:
             raise ConfigError(f"mushroom {target_id}: cap_diameter = {spec.cap_diameter} m does not fit the "
                               f"gripper's {cfg.gripper.max_opening_m} m opening with 1 cm to spare")
-        self.gripper = self.sim.add_gripper(grasp, opening_m=spec.cap_diameter + 0.01)
+        self.gripper = self.sim.add_gripper(grasp, opening_m=grasp_opening_m(spec))
         self.index = self.sim.mushrooms.index(self.mushroom)
         self._neighbour_vm = 0.0
         self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
@@ -142,7 +155,7 @@ class UprootSim:
         tcp = target.position + TCP_OFFSET_M * z_axis(target.orientation) + self.twist[:3] * dt
         orn = quat_mul(quat_from_rotvec(self.twist[3:] * dt), target.orientation)
         flange = tcp - TCP_OFFSET_M * z_axis(orn)
-        grip = float(np.clip(action[6], 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N)) * cfg.gripper.f_safe_N
+        grip = float(grip_command_N(action[6], cfg))
         if abs(grip - self.gripper.grip_force_N) > 1e-9:
             self.gripper.close(grip)
         log = self.sim.step_control(Pose(flange, orn))
