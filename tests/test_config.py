@@ -47,6 +47,8 @@ def test_yaml_round_trip(tmp_path: Path) -> None:
     ({"mushroom": {"colour": 1}}, ["mushroom.colour", "unknown key"]),
     ({"robot": {}}, ["robot", "unknown section"]),
     ({"sim": {"gravity_m_s2": True}}, ["sim.gravity_m_s2", "True", "number"]),
+    ({"mppi": {"rollout_physics_dt_s": 0.003}}, ["mppi.rollout_physics_dt_s", "0.003", "divide"]),
+    ({"mppi": {"rollout_physics_dt_s": 0.0005}}, ["mppi.rollout_physics_dt_s", "at least sim.physics_dt_s"]),
 ])
 def test_bad_values_are_rejected_with_one_line(data: dict, must_name: list[str]) -> None:
     with pytest.raises(ConfigError) as info:

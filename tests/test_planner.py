@@ -138,6 +138,38 @@ def test_workers_reproduce_in_process_rollouts_through_a_detachment() -> None:
         master.close()
 
 
+@pytest.mark.parametrize(("mu", "twist"), [(1.0, (0.0, 0.0, 0.06, 0.0, 0.0, 0.0)),     # a pull
+                                           # a bend: 0.9 rad/s about the root, v = w x (TCP - root)
+                                           (0.3, (0.032, 0.0, 0.005, 0.0, 0.9, 0.0))])
+def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...]) -> None:
+    """The samples step at mppi.rollout_physics_dt_s (2 ms), the master at 1 ms: the same actions
+    must give the same maneuver (failure within one control step, stresses within 10% of S_y,
+    the cap within 0.5 mm), and a rollout must leave the master's own stepping untouched."""
+    cfg = Config().replace(mushroom={"cap_lateral_friction": mu})
+    assert cfg.mppi.rollout_physics_dt_s == 2 * cfg.sim.physics_dt_s
+    action = np.r_[twist, 2.4 / cfg.gripper.f_safe_N]
+    actions = np.tile(action, (1, 30, 1))
+    master, twin = UprootSim(single_mushroom_scene(), 0, cfg), UprootSim(single_mushroom_scene(), 0, cfg)
+    try:
+        for u in (master, twin):
+            u.close_on_cap(cfg.mppi.initial_grip_N)
+        coarse = master.rollouts(actions)[0]
+        fine = np.array([master.apply(a) for a in actions[0]])
+        np.testing.assert_array_equal(fine, [twin.apply(a) for a in actions[0]])  # no trace of the rollout
+        s_y = cfg.mushroom.yield_stress_Pa
+        fail_fine, fail_coarse = (int(np.argmax(q[:, Q["attached"]] < 0.5)) for q in (fine, coarse))
+        assert not fine[-1, Q["attached"]] and abs(fail_fine - fail_coarse) <= 1
+        # while both are attached, short of the step that crosses S_y (where the stress climbs
+        # ~S_y / 2 per control step, so a physics step of timing is ~10% of S_y)
+        before = slice(0, min(fail_fine, fail_coarse) - 1)
+        for name in ("von_mises_Pa", "axial_Pa", "bending_Pa"):
+            assert np.abs(fine[before, Q[name]] - coarse[before, Q[name]]).max() < 0.1 * s_y, name
+        assert np.abs(fine[:, 3:6] - coarse[:, 3:6]).max() < 5e-4
+    finally:
+        master.close()
+        twin.close()
+
+
 def test_a_dead_worker_is_reported_not_waited_on() -> None:
     cfg = Config()
     pool = WorkerPool(single_mushroom_scene(), 0, cfg, workers=2, timeout_s=30)
@@ -187,13 +219,15 @@ def test_initial_plan_holds_still_at_the_start_grip() -> None:
 
 @pytest.mark.slow
 def test_reduced_ab_test_pull_at_high_friction_bend_at_low() -> None:
-    """Paper Fig. 7, reduced (30 samples, 0.5 s, seed 0 for both cases): the same planner,
-    costs and start; only the cap friction differs."""
+    """Paper Fig. 7, reduced to 0.3 s of the maneuver (the failure comes at 0.05-0.09 s), at the
+    paper's 60 samples, seed 0 for both cases: the same planner, costs and start; only the cap
+    friction differs. (At 30 samples case B's bending leads axial stress by 1.8x, short of the 2x
+    of "bend": the margin is thin at 45 mm, README "The AB test".)"""
     from mushroom_harvest.planning.planner import plan_uprooting
 
     results = {}
     for case, mu in (("A", 1.0), ("B", 0.3)):
-        cfg = Config().replace(mushroom={"cap_lateral_friction": mu}, mppi={"samples": 30, "time_limit_s": 0.5})
+        cfg = Config().replace(mushroom={"cap_lateral_friction": mu}, mppi={"time_limit_s": 0.3})
         results[case] = plan_uprooting(single_mushroom_scene(), 0, cfg, seed=0, workers=2)
     a, b = results["A"], results["B"]
     limit = 1.05 * Config().gripper.f_safe_N

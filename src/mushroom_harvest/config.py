@@ -192,6 +192,9 @@ class MppiConfig:
                                0.0, 100.0)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
     workers: int = _field(0, "rollout worker processes; 0 = one per CPU core", -1, 256)
+    rollout_physics_dt_s: float = _field(
+        0.002, "physics time step of the sampling rollouts (s); the master (the plan) always steps at "
+               "sim.physics_dt_s. 0 = the master's step", 0.0, 0.1, lo_open=False)
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,12 @@ class Config:
         if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
             raise ConfigError(f"{where}: sim.control_dt_s = {cfg.sim.control_dt_s}: must be a whole multiple of "
                               f"sim.physics_dt_s = {cfg.sim.physics_dt_s}")
+        roll = cfg.mppi.rollout_physics_dt_s
+        if roll > 0.0:
+            ratio = cfg.sim.control_dt_s / roll
+            if roll < cfg.sim.physics_dt_s - 1e-12 or abs(ratio - round(ratio)) > 1e-6:
+                raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must be at least sim.physics_dt_s "
+                                  f"= {cfg.sim.physics_dt_s} and divide sim.control_dt_s = {cfg.sim.control_dt_s}")
         return cfg
 
     def to_dict(self) -> dict[str, Any]:

@@ -29,6 +29,10 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
                may as well push into one and tear it out. This term can make sparing them part of
                the optimum. Off by default (the paper's cost): at w_n = 1 the plan for a 54 mm cap
                beside a neighbour no longer reached its goal within 1.4 s.
+
+Rollouts step the engine at ``mppi.rollout_physics_dt_s`` (2 ms), the master at the paper's 1 ms:
+the samples are MPPI's model of the master, as coarse as keeps them within a few percent of it
+(tested), and the master that executes the plan is never stepped coarsely.
 """
 
 from __future__ import annotations
@@ -120,6 +124,8 @@ class UprootSim:
                               f"gripper's {cfg.gripper.max_opening_m} m opening with 1 cm to spare")
         self.gripper = self.sim.add_gripper(grasp, opening_m=grasp_opening_m(spec))
         self.index = self.sim.mushrooms.index(self.mushroom)
+        self._grip_height = grip_height(spec)
+        self._apex_height = spec.stem_height + spec.cap_height
         self._neighbour_vm = 0.0
         self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
         self.twist = np.zeros(6)
@@ -167,7 +173,8 @@ class UprootSim:
         out = np.zeros(len(QUANTITY_NAMES))
         hand = g.pose()
         out[0:3] = tcp_of(hand)
-        out[3:6] = m.point_on_axis(grip_height(m.spec))
+        root, axis, tilt = m.axis_state()
+        out[3:6] = root + self._grip_height * axis
         out[Q["grip_N"]] = float(self.sim.grip_forces(self.target_id).sum())
         if m.attached:
             w = m.root_wrench()
@@ -175,22 +182,26 @@ class UprootSim:
             out[Q["von_mises_Pa"]], out[Q["attached"]] = float(vm), 1.0
             out[Q["axial_Pa"]], out[Q["bending_Pa"]], out[Q["torsion_Pa"]] = float(axial), float(bending), \
                 float(torsion)
-        out[Q["tilt_deg"]] = m.tilt_deg()
-        out[Q["apex_z"]] = float(m.apex()[2])
+        out[Q["tilt_deg"]] = tilt
+        out[Q["apex_z"]] = float((root + self._apex_height * axis)[2])
         out[Q["qx"]:Q["qw"] + 1] = hand.orientation
         out[Q["neighbour_vm_Pa"]] = self._neighbour_vm
         out[Q["neighbours_detached"]] = sum(not n.attached for i, n in enumerate(self.sim.mushrooms) if i != self.index)
         return out
 
     def rollouts(self, actions: np.ndarray) -> np.ndarray:
-        """Quantities (k, T, Q) of each action sequence (k, T, 7) from the current state."""
+        """Quantities (k, T, Q) of each action sequence (k, T, 7) from the current state, stepped
+        at ``mppi.rollout_physics_dt_s``: the samples are MPPI's model and may be coarser than
+        the master, which executes (and so plans) at ``sim.physics_dt_s``."""
         start = self.save()
         k, horizon, _ = actions.shape
         out = np.zeros((k, horizon, len(QUANTITY_NAMES)))
-        for i in range(k):
-            self.restore(start)
-            for t in range(horizon):
-                out[i, t] = self.apply(actions[i, t])
+        dt = self.cfg.mppi.rollout_physics_dt_s or self.cfg.sim.physics_dt_s
+        with self.sim.time_step(dt):
+            for i in range(k):
+                self.restore(start)
+                for t in range(horizon):
+                    out[i, t] = self.apply(actions[i, t])
         self.restore(start)
         self.discard(start)
         return out

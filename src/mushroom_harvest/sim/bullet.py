@@ -7,6 +7,7 @@ other module juggles them. Everything that talks to ``pybullet`` directly lives 
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -47,11 +48,21 @@ class World:
             frictionERP=cfg.friction_erp, deterministicOverlappingPairs=1, numSubSteps=0)
         self.p.setGravity(0.0, 0.0, -cfg.gravity_m_s2)
         self.time_s = 0.0
+        self.dt_s = cfg.physics_dt_s
+        # The hot calls bound once: BulletClient looks every call up by name (~1.3 us each).
+        self.client_id: int = self.p._client
+        self._step = functools.partial(pybullet.stepSimulation, physicsClientId=self.client_id)
 
     # -- stepping and state
     def step(self) -> None:
-        self.p.stepSimulation()
-        self.time_s += self.cfg.physics_dt_s
+        self._step()
+        self.time_s += self.dt_s
+
+    def set_time_step(self, dt_s: float) -> None:
+        """Change the physics step (not part of a saved state: the caller restores it)."""
+        if dt_s != self.dt_s:
+            self.p.setPhysicsEngineParameter(fixedTimeStep=dt_s)
+            self.dt_s = dt_s
 
     def save_state(self) -> int:
         return self.p.saveState()
@@ -198,10 +209,15 @@ class Body:
 
     def pd_control(self, joints: Sequence[int], targets: Sequence[float], kp: Sequence[float],
                    kd: Sequence[float], max_force: Sequence[float]) -> None:
-        """Explicit PD law in the engine: tau = kp (q* - q) - kd qd, clipped to ``max_force``."""
-        for j, q, p_gain, d_gain, f in zip(joints, targets, kp, kd, max_force, strict=True):
-            self.p.setJointMotorControl2(self.uid, j, pybullet.PD_CONTROL, targetPosition=q, targetVelocity=0.0,
-                                         positionGain=p_gain, velocityGain=d_gain, force=f)
+        """Explicit PD law in the engine: tau = kp (q* - q) - kd qd, clipped to ``max_force``.
+        One array call: each PD_CONTROL call is a plugin command of ~0.27 ms, whatever its size."""
+        n = len(joints)
+        if not (len(targets) == len(kp) == len(kd) == len(max_force) == n):
+            raise ValueError("pd_control: one target, gain pair and force limit per joint")
+        self.p.setJointMotorControlArray(self.uid, list(joints), pybullet.PD_CONTROL,
+                                         targetPositions=[float(q) for q in targets], targetVelocities=[0.0] * n,
+                                         positionGains=[float(g) for g in kp], velocityGains=[float(g) for g in kd],
+                                         forces=[float(f) for f in max_force])
 
     def position_control(self, joints: Sequence[int], targets: Sequence[float], max_force: Sequence[float],
                          max_velocity: float | None = None) -> None:
@@ -241,6 +257,12 @@ class Constraint:
     def set_max_force(self, force_N: float) -> None:
         self.max_force_N = force_N
         self.p.changeConstraint(self.uid, maxForce=force_N)
+
+    def move_raw(self, position: Sequence[float], orientation: Sequence[float]) -> None:
+        """``move_child_frame`` from plain floats, bypassing BulletClient's per-call lookup (the
+        stepping loop moves the flange target every physics step)."""
+        pybullet.changeConstraint(self.uid, jointChildPivot=position, jointChildFrameOrientation=orientation,
+                                  maxForce=self.max_force_N, physicsClientId=self.world.client_id)
 
     def move_child_frame(self, pose: Pose, max_force_N: float | None = None) -> None:
         pos, orn = pose.as_tuple()

@@ -117,6 +117,13 @@ class Gripper:
         self.target = pose
         self.flange.move_child_frame(pose)
 
+    def drive(self, position: list[float], orientation: tuple[float, ...]) -> None:
+        """``move_to`` for the stepping loop: a flange target as plain floats, no ``target``
+        bookkeeping (the caller sets ``target`` once it has driven the whole path)."""
+        if self.mount is not None:
+            raise RuntimeError("a hand mounted on an arm moves with the arm, not by a flange target")
+        self.flange.move_raw(position, orientation)
+
     def close(self, force_N: float) -> None:
         """Drive the fingers shut with a total squeeze of ``force_N`` (``force_N / 2`` each)."""
         self.grip_force_N = float(np.clip(force_N, 0.0, 2.0 * self.cfg.finger_max_force_N))

@@ -219,3 +219,10 @@ class SimMushroom:
     def tilt_deg(self) -> float:
         """Angle between the stem axis now and its rest axis in the bed."""
         return angle_deg(self.axis(), self._rest_axis)
+
+    def axis_state(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(root point, stem axis, tilt in deg) from one link query: what ``point_on_axis``,
+        ``apex`` and ``tilt_deg`` each query on their own (the rollouts read all three every step)."""
+        pose = self.stem_pose()
+        axis = z_axis(pose.orientation)
+        return pose.position, axis, angle_deg(axis, self._rest_axis)

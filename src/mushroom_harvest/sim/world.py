@@ -7,6 +7,8 @@ state (the engine's state plus which mushrooms are attached and what the gripper
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,6 +109,22 @@ class BedSim:
     def steps_per_control(self) -> int:
         return self._steps_per_control
 
+    @contextlib.contextmanager
+    def time_step(self, dt_s: float) -> Iterator[None]:
+        """Step at ``dt_s`` inside the block (the sampling rollouts' coarser model), then go back;
+        ``dt_s`` must divide the control period."""
+        old, old_n = self.world.dt_s, self._steps_per_control
+        n = round(self.cfg.sim.control_dt_s / dt_s)
+        if n < 1 or abs(n * dt_s - self.cfg.sim.control_dt_s) > 1e-9:
+            raise ValueError(f"physics step {dt_s} s does not divide the control period {self.cfg.sim.control_dt_s} s")
+        self.world.set_time_step(dt_s)
+        self._steps_per_control = n
+        try:
+            yield
+        finally:
+            self.world.set_time_step(old)
+            self._steps_per_control = old_n
+
     # -- stepping
     def step_physics(self) -> tuple[np.ndarray, list[int]]:
         """One physics step, then the root check of every attached mushroom (eq. 3)."""
@@ -135,27 +153,31 @@ class BedSim:
         peak = np.zeros(len(self.mushrooms))
         freed: list[int] = []
         n = self._steps_per_control
-        poses: list[Pose] | None = None
+        path: tuple[list[list[float]], list[tuple[float, ...]]] | None = None
         if gripper_target is not None:
             if self.gripper is None:
                 raise ValueError("a gripper target needs a gripper")
             start = self.gripper.target
             s = np.arange(1, n + 1) / n
             pos = start.position + s[:, None] * (gripper_target.position - start.position)
-            same = np.array_equal(start.orientation, gripper_target.orientation)
-            poses = [Pose(p, gripper_target.orientation if same else slerp(start.orientation,
-                                                                          gripper_target.orientation, si))
-                     for p, si in zip(pos, s, strict=True)]
+            end = tuple(map(float, gripper_target.orientation))
+            if np.array_equal(start.orientation, gripper_target.orientation):
+                orns = [end] * n
+            else:
+                orns = [tuple(slerp(start.orientation, gripper_target.orientation, si)) for si in s]
+            path = (pos.tolist(), orns)
         for k in range(n):
-            if poses is not None and self.gripper is not None:
-                self.gripper.move_to(poses[k])
+            if path is not None and self.gripper is not None:
+                self.gripper.drive(path[0][k], path[1][k])
             stress, new = self.step_physics()
             np.maximum(peak, stress, out=peak)
             freed.extend(new)
+        if path is not None and self.gripper is not None:
+            self.gripper.target = Pose(np.asarray(path[0][-1]), np.asarray(path[1][-1]))
         return StepLog(peak, freed)
 
     def settle(self, seconds: float) -> None:
-        for _ in range(round(seconds / self.cfg.sim.physics_dt_s)):
+        for _ in range(round(seconds / self.world.dt_s)):
             self.step_physics()
 
     # -- readings
