@@ -49,6 +49,7 @@ def test_yaml_round_trip(tmp_path: Path) -> None:
     ({"sim": {"gravity_m_s2": True}}, ["sim.gravity_m_s2", "True", "number"]),
     ({"mppi": {"rollout_physics_dt_s": 0.003}}, ["mppi.rollout_physics_dt_s", "0.003", "divide"]),
     ({"mppi": {"rollout_physics_dt_s": 0.0005}}, ["mppi.rollout_physics_dt_s", "at least sim.physics_dt_s"]),
+    ({"cost": {"force_measure": "peak"}}, ["cost.force_measure", "peak", "contact_and_command"]),
 ])
 def test_bad_values_are_rejected_with_one_line(data: dict, must_name: list[str]) -> None:
     with pytest.raises(ConfigError) as info:

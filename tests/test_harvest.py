@@ -39,6 +39,33 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
     json.dumps(s, default=float)
 
 
+def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:
+    """Target: the strongest root and the most slippery cap the spread allows (so the plan tears
+    it out and holds it for any true values); neighbours: the weakest, stiffest roots (so a plan
+    that spares them in the master spares them in the real world)."""
+    from mushroom_harvest.pipeline import fragile_neighbours, planning_config
+    from mushroom_harvest.robot.world import perturb_materials
+
+    cfg, h, m = CFG, CFG.harvest, CFG.mushroom
+    bed = generate_bed(6, 3)
+    target = bed.mushrooms[2].id
+    plan_cfg = planning_config(cfg)
+    master = fragile_neighbours(bed, target, cfg)
+    tgt = master.by_id(target).material_config(plan_cfg.mushroom)
+    assert tgt.yield_stress_Pa == pytest.approx(m.yield_stress_Pa * h.plan_yield_factor)
+    assert tgt.cap_lateral_friction == pytest.approx(m.cap_lateral_friction - h.friction_spread)
+    assert planning_config(cfg, held=1).mushroom.yield_stress_Pa == pytest.approx(
+        m.yield_stress_Pa * h.plan_yield_factor * h.retry_yield_gain)
+    neighbours = [s.material_config(plan_cfg.mushroom) for s in master.mushrooms if s.id != target]
+    assert len(neighbours) == 5
+    truths = [s.material_config(m) for seed in range(20) for s in perturb_materials(bed, cfg, seed).mushrooms]
+    for n in neighbours:   # at or beyond every true value the spread draws
+        assert n.yield_stress_Pa <= min(t.yield_stress_Pa for t in truths)
+        assert n.young_modulus_Pa >= max(t.young_modulus_Pa for t in truths)
+    assert tgt.yield_stress_Pa >= max(t.yield_stress_Pa for t in truths)
+    assert tgt.cap_lateral_friction <= min(t.cap_lateral_friction for t in truths)
+
+
 def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", *args], capture_output=True, text=True,
                           timeout=120)

@@ -49,6 +49,13 @@ def test_cost_terms_follow_eq4_to_7() -> None:
     # eq. 6 as printed (force inside the limit) can be added; it is off by default
     gentle = cfg.replace(cost={"w_grip": 0.1})
     np.testing.assert_allclose(picking_cost(q, goal, gentle, 8000.0).force[:2], [0.2, 0.299])
+    # a command above f_safe counts even where the master's cap feels less (slipping half out)
+    q2 = q.copy()
+    q2[:, Q["grip_N"]] = 1.5
+    q2[:, Q["grip_cmd_N"]] = [2.0, 3.2, 2.9, 4.0]
+    np.testing.assert_allclose(picking_cost(q2, goal, cfg, 8000.0).force, [0.0, cfg.cost.w_force * 3.2, 0.0,
+                                                                           cfg.cost.w_force * 4.0])
+    assert not picking_cost(q2, goal, cfg.replace(cost={"force_measure": "contact"}), 8000.0).force.any()
     # each term can be switched off from the configuration
     off = cfg.replace(cost={"w_force": 0.0, "w_stress": 0.0})
     t2 = picking_cost(q, goal, off, 8000.0)
@@ -63,7 +70,12 @@ def test_neighbour_term_weighs_their_root_stress_and_tear_outs() -> None:
     terms = picking_cost(q, np.zeros(3), cfg, yield_stress_Pa=8000.0)
     np.testing.assert_allclose(terms.neighbour, [0.0, 0.5 * cfg.cost.w_neighbour,
                                                  0.5 * cfg.cost.w_neighbour + cfg.cost.w_neighbour_detach])
-    assert not picking_cost(q, np.zeros(3), Config(), 8000.0).neighbour.any()   # the paper's cost by default
+    # by default only a tear-out costs (the stress share is off); the paper's cost at w = 0
+    assert Config().cost.w_neighbour_detach > 0.0
+    np.testing.assert_allclose(picking_cost(q, np.zeros(3), Config(), 8000.0).neighbour,
+                               [0.0, 0.0, Config().cost.w_neighbour_detach])
+    paper = Config().replace(cost={"w_neighbour_detach": 0.0})
+    assert not picking_cost(q, np.zeros(3), paper, 8000.0).neighbour.any()
 
 
 def test_pushing_the_target_into_a_neighbour_loads_the_neighbours_root() -> None:
@@ -158,7 +170,8 @@ def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...]) -
         np.testing.assert_array_equal(fine, [twin.apply(a) for a in actions[0]])  # no trace of the rollout
         s_y = cfg.mushroom.yield_stress_Pa
         fail_fine, fail_coarse = (int(np.argmax(q[:, Q["attached"]] < 0.5)) for q in (fine, coarse))
-        assert not fine[-1, Q["attached"]] and abs(fail_fine - fail_coarse) <= 1
+        assert not fine[-1, Q["attached"]] and not coarse[-1, Q["attached"]]
+        assert abs(fail_fine - fail_coarse) <= 1
         # while both are attached, short of the step that crosses S_y (where the stress climbs
         # ~S_y / 2 per control step, so a physics step of timing is ~10% of S_y)
         before = slice(0, min(fail_fine, fail_coarse) - 1)

@@ -149,13 +149,20 @@ class CostConfig:
     w_grip: float = _field(
         0.0, "weight per newton of total grip force *inside* the safe limit (eq. 6 as printed; 0: off, "
              "the text's reading)", 0.0, 1e6, lo_open=False)
+    force_measure: str = _field(
+        "contact_and_command", "what C_force reads: 'contact' (the fingers' measured normal force, the paper's) or "
+        "'contact_and_command' (the larger of it and the commanded squeeze: in the master a cap that slips partly "
+        "out of the fingers feels less than the command; executed open loop on a cap held firmly, the same "
+        "command squeezes it with all of it)",
+        choices=("contact", "contact_and_command"))
     w_stress: float = _field(1.0e-4, "omega_sigma: root stress reward weight (eq. 7)", 0.0, 1e6,
                              lo_open=False)
     w_neighbour: float = _field(
         0.0, "weight of the highest neighbour root stress, in units of S_y (not in the paper, off by default: "
              "at 1.0 a 54 mm cap's plan no longer reached its goal in 1.4 s)", 0.0, 1e6, lo_open=False)
-    w_neighbour_detach: float = _field(0.0, "cost per neighbour whose root the maneuver tore (not in the paper, "
-                                            "off by default)", 0.0, 1e6, lo_open=False)
+    w_neighbour_detach: float = _field(
+        5.0, "cost per control step for each neighbour whose root the maneuver has torn (not in the paper; "
+             "0 is the paper's cost; only a master with neighbours has any)", 0.0, 1e6, lo_open=False)
     goal_offset_m: float = _field(0.05, "the goal is the cap's start position raised by this (m)", 0.0, 1.0)
     goal_tolerance_m: float = _field(0.005, "the plan ends when the freed cap is this close to the goal (m)",
                                      0.0, 1.0)
@@ -267,9 +274,12 @@ class Config:
         roll = cfg.mppi.rollout_physics_dt_s
         if roll > 0.0:
             ratio = cfg.sim.control_dt_s / roll
-            if roll < cfg.sim.physics_dt_s - 1e-12 or abs(ratio - round(ratio)) > 1e-6:
-                raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must be at least sim.physics_dt_s "
-                                  f"= {cfg.sim.physics_dt_s} and divide sim.control_dt_s = {cfg.sim.control_dt_s}")
+            if roll < cfg.sim.physics_dt_s - 1e-12:
+                raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must be at least "
+                                  f"sim.physics_dt_s = {cfg.sim.physics_dt_s}")
+            if abs(ratio - round(ratio)) > 1e-6:
+                raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must divide "
+                                  f"sim.control_dt_s = {cfg.sim.control_dt_s}")
         return cfg
 
     def to_dict(self) -> dict[str, Any]:

@@ -151,11 +151,6 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
     held_at: dict[int, int] = {}                 # place index -> picks there whose root held
     frames: list[np.ndarray] = []
     n_workers = cfg.mppi.workers if workers is None else workers
-    def plan_cfg_for(held: int) -> Config:
-        """The master plans against the strongest, softest root the identified spread allows, and
-        against a stronger one again for each earlier pick at this place whose root held."""
-        factor = h.plan_yield_factor * h.retry_yield_gain ** held
-        return cfg.replace(mushroom={"yield_stress_Pa": cfg.mushroom.yield_stress_Pa * factor})
     end_reason = "attempt limit reached"
     camera_view = OrbitCamera((-0.2, 0.0, 0.22), distance=1.35, yaw_deg=50.0, pitch_deg=-28.0, width=480, height=360)
     with RealWorld(truth, cfg) as world:
@@ -223,13 +218,14 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
                 except UnreachableError as exc:
                     pick.status, pick.reason = "unreachable", str(exc)
                     continue
-                master = scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw)
+                master = fragile_neighbours(scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw),
+                                            selection.mushroom_index, cfg)
                 target_spec = master.mushrooms[selection.mushroom_index]
                 # line 8: MPPI
                 note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
                 t0 = time.perf_counter()
                 try:
-                    plan = plan_uprooting(master, selection.mushroom_index, plan_cfg_for(held),
+                    plan = plan_uprooting(master, selection.mushroom_index, planning_config(cfg, held),
                                           seed=seed * 1000 + k, workers=n_workers)
                 except ConfigError as exc:
                     pick.times_s["plan"] = time.perf_counter() - t0
@@ -315,6 +311,38 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
     ok = sum(1 for m in mushrooms if m["harvested"] and not m["bruised"])
     return HarvestResult(scene, truth, picks, mushrooms, collateral, ok / len(mushrooms) if mushrooms else 0.0,
                          time.perf_counter() - wall0, end_reason, frames)
+
+
+def planning_config(cfg: Config, held: int = 0) -> Config:
+    """The master's configuration: the target planned against the strongest, softest root the
+    identified spread allows (``harvest.plan_yield_factor``), a stronger one again for each
+    earlier pick at this place whose root held (``retry_yield_gain``), and the most slippery cap
+    (``- friction_spread``): a plan that tears that root out and holds that cap on the way up does
+    so for every mushroom the spread allows."""
+    from .robot.world import MIN_CAP_FRICTION
+
+    h = cfg.harvest
+    factor = h.plan_yield_factor * h.retry_yield_gain ** held
+    return cfg.replace(mushroom={
+        "yield_stress_Pa": cfg.mushroom.yield_stress_Pa * factor,
+        "cap_lateral_friction": max(MIN_CAP_FRICTION, cfg.mushroom.cap_lateral_friction - h.friction_spread)})
+
+
+def fragile_neighbours(master: Scene, target_id: int, cfg: Config) -> Scene:
+    """The master's neighbours as the most fragile roots the identified spread allows: the lowest
+    S_y, ``S_y (1 - yield_spread)``, and the highest E, ``E (1 + stiffness_spread)`` (a cap pushed
+    aside by a given distance loads a stiffer root more, eq. 1). The target is planned against
+    the *strongest* root (``planning_config``); its neighbours are what a plan must not tear out, so
+    the master holds them to the opposite bound. Set on each neighbour, these two are not touched by
+    ``planning_config``, which lowers every cap's friction."""
+    from dataclasses import replace
+
+    h, m = cfg.harvest, cfg.mushroom
+    weak = {"yield_stress_Pa": m.yield_stress_Pa * (1.0 - h.yield_spread),
+            "young_modulus_Pa": m.young_modulus_Pa * (1.0 + h.stiffness_spread)}
+    specs = tuple(spec if spec.id == target_id else replace(spec, material={**spec.material, **weak})
+                  for spec in master.mushrooms)
+    return replace(master, mushrooms=specs)
 
 
 def _truth_of(world: Any, apex: np.ndarray) -> int | None:

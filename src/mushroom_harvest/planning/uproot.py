@@ -20,15 +20,20 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
     C_force  = w_f * F if F > f_safe else w_grip * F                             (eq. 6, as the
                text reads it: penalise force *outside* the safe limit; eq. 6 as printed
                penalises force below it, which ``w_grip`` > 0 adds; off by default).
-               F is the measured total normal force of the fingers.
+               F is the measured total normal force of the fingers, or the commanded squeeze where
+               that is larger (``cost.force_measure``): in the master a cap that slips half out of
+               the fingers feels less than the command; executed open loop on a cap held firmly,
+               the same command squeezes it with all of it.
     C_stress = -w_sigma * sigma_VM while attached, -w_sigma * S_y once detached     (eq. 7)
                Held at S_y after failure so that the reward does not vanish at success (the
                literal eq. 7 teaches the planner to hold the root just below yield).
     C_neigh  = w_n * max_n(sigma_VM,n) / S_y + w_nd * (neighbours torn out)       (not in the paper)
                The master holds the target's neighbours; the paper's cost ignores them, so a bend
-               may as well push into one and tear it out. This term can make sparing them part of
-               the optimum. Off by default (the paper's cost): at w_n = 1 the plan for a 54 mm cap
-               beside a neighbour no longer reached its goal within 1.4 s.
+               may as well push into one and tear it out. The tear-out count (w_nd = 5 per step by
+               default) makes sparing them part of the optimum; a single mushroom (the paper's AB
+               test) has no neighbours and the paper's cost. The stress share is off by default:
+               at w_n = 1 the plan for a 54 mm cap beside a neighbour no longer reached its goal
+               within 1.4 s.
 
 Rollouts step the engine at ``mppi.rollout_physics_dt_s`` (2 ms), the master at the paper's 1 ms:
 the samples are MPPI's model of the master, as coarse as keeps them within a few percent of it
@@ -65,6 +70,7 @@ QUANTITY_NAMES: tuple[str, ...] = (
     "qx", "qy", "qz", "qw",  # the hand's orientation (for waypoints)
     "neighbour_vm_Pa",       # the highest root stress of any other mushroom during the step
     "neighbours_detached",   # how many other mushrooms' roots have failed
+    "grip_cmd_N",            # the squeeze the fingers are commanded to (their motors' force limit)
 )
 Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
 
@@ -125,7 +131,6 @@ class UprootSim:
         self.gripper = self.sim.add_gripper(grasp, opening_m=grasp_opening_m(spec))
         self.index = self.sim.mushrooms.index(self.mushroom)
         self._grip_height = grip_height(spec)
-        self._apex_height = spec.stem_height + spec.cap_height
         self._neighbour_vm = 0.0
         self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
         self.twist = np.zeros(6)
@@ -183,10 +188,11 @@ class UprootSim:
             out[Q["axial_Pa"]], out[Q["bending_Pa"]], out[Q["torsion_Pa"]] = float(axial), float(bending), \
                 float(torsion)
         out[Q["tilt_deg"]] = tilt
-        out[Q["apex_z"]] = float((root + self._apex_height * axis)[2])
+        out[Q["apex_z"]] = float((root + m.apex_height_m * axis)[2])
         out[Q["qx"]:Q["qw"] + 1] = hand.orientation
         out[Q["neighbour_vm_Pa"]] = self._neighbour_vm
         out[Q["neighbours_detached"]] = sum(not n.attached for i, n in enumerate(self.sim.mushrooms) if i != self.index)
+        out[Q["grip_cmd_N"]] = g.grip_force_N
         return out
 
     def rollouts(self, actions: np.ndarray) -> np.ndarray:
@@ -197,13 +203,15 @@ class UprootSim:
         k, horizon, _ = actions.shape
         out = np.zeros((k, horizon, len(QUANTITY_NAMES)))
         dt = self.cfg.mppi.rollout_physics_dt_s or self.cfg.sim.physics_dt_s
-        with self.sim.time_step(dt):
-            for i in range(k):
-                self.restore(start)
-                for t in range(horizon):
-                    out[i, t] = self.apply(actions[i, t])
-        self.restore(start)
-        self.discard(start)
+        try:
+            with self.sim.time_step(dt):
+                for i in range(k):
+                    self.restore(start)
+                    for t in range(horizon):
+                        out[i, t] = self.apply(actions[i, t])
+        finally:
+            self.restore(start)
+            self.discard(start)
         return out
 
     def close(self) -> None:
@@ -232,6 +240,8 @@ def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: 
     tcp, cap = q[..., 0:3], q[..., 3:6]
     dist = c.w_dist * np.linalg.norm(tcp - cap, axis=-1) + c.w_goal * np.linalg.norm(goal - cap, axis=-1)
     grip = q[..., Q["grip_N"]]
+    if c.force_measure == "contact_and_command":
+        grip = np.maximum(grip, q[..., Q["grip_cmd_N"]])
     force = np.where(grip > cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
     attached = q[..., Q["attached"]] > 0.5
     stress = -c.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], yield_stress_Pa),

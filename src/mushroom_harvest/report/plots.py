@@ -70,9 +70,7 @@ def plot_plan(result, path: Path) -> Path:  # type: ignore[no-untyped-def]
     axes[1].axhline(result.yield_stress_Pa / 1e3, color="r", ls="--", label="S_y")
     axes[1].set_ylabel("root stress (kPa)")
     axes[2].plot(t, q[:, Q["grip_N"]], label="measured total grip")
-    if result.log.actions:
-        grip_cmd = np.asarray(result.log.actions)[:, 6] * result.f_safe_N
-        axes[2].plot(t[1:], grip_cmd, lw=0.8, ls=":", label="commanded")
+    axes[2].plot(t, q[:, Q["grip_cmd_N"]], lw=0.8, ls=":", label="commanded squeeze")
     axes[2].axhline(result.f_safe_N, color="r", ls="--", label="f_safe")
     axes[2].set_ylabel("force (N)")
     axes[3].plot(t, q[:, Q["tilt_deg"]], label="tilt (deg)")

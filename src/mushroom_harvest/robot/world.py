@@ -29,6 +29,7 @@ from ..sim.world import BedSim
 from .panda import HAND_LINK, PARK_Q, PandaArm
 
 BIN_HALF_M = 0.07
+MIN_CAP_FRICTION = 0.01   # the floor of any drawn or worst-case cap friction
 BIN_WALL_M = 0.05
 BIN_RGBA = (0.2, 0.45, 0.7, 1.0)
 
@@ -47,7 +48,7 @@ def perturb_materials(scene: Scene, cfg: Config, seed: int) -> Scene:
         material["young_modulus_Pa"] = float(base.young_modulus_Pa * rng.uniform(1 - h.stiffness_spread,
                                                                                   1 + h.stiffness_spread))
         material["yield_stress_Pa"] = float(base.yield_stress_Pa * rng.uniform(1 - h.yield_spread, 1 + h.yield_spread))
-        material["cap_lateral_friction"] = float(max(0.01, base.cap_lateral_friction
+        material["cap_lateral_friction"] = float(max(MIN_CAP_FRICTION, base.cap_lateral_friction
                                                      + rng.uniform(-h.friction_spread, h.friction_spread)))
         out.append(replace(spec, material=material))
     return replace(scene, mushrooms=tuple(out))
@@ -111,7 +112,7 @@ class RealWorld:
             watch: int | None = None) -> None:
         """Track the timed joint trajectory (t, q, qd), interpolated every physics step; ``grip_N``
         (per sample, total squeeze) is commanded when it changes. Records into ``log``."""
-        dt = self.cfg.sim.physics_dt_s
+        dt = self.sim.world.dt_s
         per_control = self.sim.steps_per_control
         steps = round(float(t[-1] - t[0]) / dt)
         start = self.sim.time_s

@@ -209,8 +209,13 @@ class SimMushroom:
         pose = self.stem_pose()
         return pose.position + height_m * z_axis(pose.orientation)
 
+    @property
+    def apex_height_m(self) -> float:
+        """Distance from the root point up the axis to the cap apex."""
+        return self.spec.stem_height + self.spec.cap_height
+
     def apex(self) -> np.ndarray:
-        return self.point_on_axis(self.spec.stem_height + self.spec.cap_height)
+        return self.point_on_axis(self.apex_height_m)
 
     def cap_centre(self) -> np.ndarray:
         """Centre of the cap underside (the stem top), world frame."""

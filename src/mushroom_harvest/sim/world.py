@@ -115,7 +115,7 @@ class BedSim:
         ``dt_s`` must divide the control period."""
         old, old_n = self.world.dt_s, self._steps_per_control
         n = round(self.cfg.sim.control_dt_s / dt_s)
-        if n < 1 or abs(n * dt_s - self.cfg.sim.control_dt_s) > 1e-9:
+        if n < 1 or abs(self.cfg.sim.control_dt_s / dt_s - n) > 1e-6:
             raise ValueError(f"physics step {dt_s} s does not divide the control period {self.cfg.sim.control_dt_s} s")
         self.world.set_time_step(dt_s)
         self._steps_per_control = n
