@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from mushroom_harvest.config import Config
@@ -64,6 +65,28 @@ def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:
         assert n.young_modulus_Pa >= max(t.young_modulus_Pa for t in truths)
     assert tgt.yield_stress_Pa >= max(t.yield_stress_Pa for t in truths)
     assert tgt.cap_lateral_friction <= min(t.cap_lateral_friction for t in truths)
+
+
+def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
+    """A root that failed on a pick whose mushroom then fell from the hand leaves it lying in the
+    bed; the camera sees it and a later pick may bin it. The judge must name it (not "no mushroom
+    there"), and must never name one already in the bin."""
+    from mushroom_harvest.pipeline import _truth_of
+    from mushroom_harvest.robot.world import RealWorld
+
+    bed = generate_bed(2, 4, cluster_probability=0.0)
+    with RealWorld(bed, CFG) as world:
+        a, b = world.sim.mushrooms
+        assert _truth_of(world, a.apex()) == a.spec.id and _truth_of(world, b.apex()) == b.spec.id
+        a.detach()
+        world.sim.settle(0.3)
+        assert not world.attached(a.spec.id) and not world.in_bin(a.spec.id)
+        assert _truth_of(world, a.apex()) == a.spec.id          # loose in the bed: still itself
+        assert _truth_of(world, a.apex() + np.array([0.05, 0.0, 0.0])) in (None, b.spec.id)
+        drop = world.bin_centre + np.array([0.0, 0.0, 0.02])
+        world.world.p.resetBasePositionAndOrientation(a.body.uid, drop.tolist(), [0, 0, 0, 1])
+        assert world.in_bin(a.spec.id)
+        assert _truth_of(world, a.apex()) is None                # binned: no longer a target
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:

@@ -346,10 +346,12 @@ def fragile_neighbours(master: Scene, target_id: int, cfg: Config) -> Scene:
 
 
 def _truth_of(world: Any, apex: np.ndarray) -> int | None:
-    """The standing true mushroom nearest a detected apex (judging only)."""
+    """The true mushroom nearest a detected apex (judging only): a standing one, or one lying
+    loose in the bed (its root failed on an earlier pick but it fell from the hand), which the
+    camera sees and a later pick may put in the bin; never one already in the bin."""
     best, best_d = None, TRUTH_MATCH_M
     for m in world.sim.mushrooms:
-        if not m.attached:
+        if not m.attached and world.in_bin(m.spec.id):
             continue
         d = float(np.linalg.norm(m.apex() - np.asarray(apex)))
         if d < best_d:
@@ -362,7 +364,7 @@ def _judge(world: Any, pick: Pick, log: Any, attached_before: dict[int, bool], c
     pick.grip_peaks_N = {i: round(f, 4) for i, f in log.peak_grip_N.items()}
     pick.max_tracking_error_rad = log.max_tracking_error_rad
     if tid is None:
-        pick.status, pick.reason = "no mushroom there", "the target detection matched no standing mushroom"
+        pick.status, pick.reason = "no mushroom there", "the target detection matched no mushroom in the bed"
         return
     pick.detached = not world.attached(tid)
     pick.harvested = world.in_bin(tid)
@@ -372,6 +374,8 @@ def _judge(world: Any, pick: Pick, log: Any, attached_before: dict[int, bool], c
                       if m.spec.id != tid and m.attached and world.apex_shift_mm(m.spec.id) > cfg.harvest.disturbed_mm]
     if pick.harvested:
         pick.status = "harvested"
+        if not attached_before.get(tid, True):
+            pick.reason = "it was lying loose: its root had failed on an earlier pick"
     elif pick.detached:
         pick.status, pick.reason = "lost", "the root failed but the mushroom did not reach the bin"
     else:
