@@ -1,13 +1,15 @@
 """How well this machine runs two rollout workers at once (JSON out).
 
-    .venv/bin/python benchmarks/parallel_scaling.py [--steps 3000] [--out benchmarks/results/parallel_scaling.json]
+    .venv/bin/python benchmarks/parallel_scaling.py [--steps 6000] [--repeats 3]
+        [--out benchmarks/results/parallel_scaling.json]
 
-The planner's 2-worker speed-up (``benchmarks/planner.py``) is bounded by the machine before the
-code: this runs the rollouts' own inner loop (``UprootSim.apply``, one control step of the default
-mushroom held by the gripper, at the rollouts' physics step) in one process alone, then in two
-processes at the same time, and a pure-Python arithmetic loop the same way as a reference that
-touches no engine. ``efficiency`` = a process's throughput beside another / alone; the best
-2-process speed-up the machine allows is ``2 x efficiency``.
+Is the planner's 2-worker speed-up (``benchmarks/planner.py``) bounded by the machine? This runs
+the rollouts' own inner loop (``UprootSim.apply``, one control step of the default mushroom held
+by the gripper, at the rollouts' physics step) in one process alone, then in two processes at the
+same time (both set up first, then released together by a barrier), and a pure-Python arithmetic
+loop the same way as a reference that touches no engine; each ``--repeats`` times.
+``efficiency`` = a process's throughput beside another / alone (medians); the best 2-process
+speed-up the machine allows is ``2 x efficiency``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _rollout_loop(steps: int) -> float:
+def _rollout_loop(steps: int, barrier) -> float:  # type: ignore[no-untyped-def]
     """Control steps per second of ``UprootSim.apply`` (the rollout workers' inner loop)."""
     from mushroom_harvest.config import Config
     from mushroom_harvest.planning.uproot import UprootSim
@@ -36,6 +38,7 @@ def _rollout_loop(steps: int) -> float:
     action = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0 / cfg.gripper.f_safe_N])
     with usim.sim.time_step(cfg.mppi.rollout_physics_dt_s or cfg.sim.physics_dt_s):
         start = usim.save()
+        barrier.wait()
         t0 = time.perf_counter()
         for i in range(steps):
             if i % 20 == 0:          # as a rollout: back to the start every horizon
@@ -46,8 +49,9 @@ def _rollout_loop(steps: int) -> float:
     return rate
 
 
-def _python_loop(steps: int) -> float:
+def _python_loop(steps: int, barrier) -> float:  # type: ignore[no-untyped-def]
     """Iterations per second of a fixed pure-Python loop (no engine, no NumPy)."""
+    barrier.wait()
     t0 = time.perf_counter()
     acc = 0.0
     for i in range(steps * 2000):
@@ -55,31 +59,50 @@ def _python_loop(steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def _measure(fn, steps: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
+def _child(name: str, steps: int, barrier, queue) -> None:  # type: ignore[no-untyped-def]
+    queue.put({"rollout": _rollout_loop, "python": _python_loop}[name](steps, barrier))
+
+
+def _run(name: str, steps: int, n: int) -> list[float]:
+    """Throughput of each of ``n`` processes started together."""
     ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        alone = pool.apply(fn, (steps,))
-    with ctx.Pool(2) as pool:
-        pair = pool.map(fn, [steps, steps])
-    eff = float(np.mean(pair)) / alone
-    return {"alone_per_s": alone, "beside_another_per_s": float(np.mean(pair)), "efficiency": eff,
+    barrier, queue = ctx.Barrier(n), ctx.Queue()
+    procs = [ctx.Process(target=_child, args=(name, steps, barrier, queue)) for _ in range(n)]
+    for p in procs:
+        p.start()
+    rates = [queue.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    return rates
+
+
+def _measure(name: str, steps: int, repeats: int) -> dict[str, object]:
+    alone = [_run(name, steps, 1)[0] for _ in range(repeats)]
+    pair = [float(np.mean(_run(name, steps, 2))) for _ in range(repeats)]
+    eff = float(np.median(pair) / np.median(alone))
+    return {"alone_per_s": alone, "beside_another_per_s": pair, "efficiency": eff,
+            "efficiency_range": [min(pair) / max(alone), max(pair) / min(alone)],
             "best_two_process_speedup": 2.0 * eff}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=3000, help="control steps per process")
+    ap.add_argument("--steps", type=int, default=6000, help="control steps per process and run")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default="benchmarks/results/parallel_scaling.json")
     args = ap.parse_args()
-    if args.steps < 100:
-        ap.error("--steps must be at least 100")
+    if args.steps < 100 or args.repeats < 1:
+        ap.error("--steps must be at least 100 and --repeats at least 1")
     result = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "steps": args.steps,
-              "rollout_control_step": _measure(_rollout_loop, args.steps),
-              "pure_python": _measure(_python_loop, args.steps)}
+              "repeats": args.repeats, "rollout_control_step": _measure("rollout", args.steps, args.repeats),
+              "pure_python": _measure("python", args.steps, args.repeats)}
     for k in ("rollout_control_step", "pure_python"):
         r = result[k]
-        print(f"{k}: alone {r['alone_per_s']:.0f}/s, beside another {r['beside_another_per_s']:.0f}/s, "
-              f"efficiency {r['efficiency']:.2f} (best 2-process speed-up {r['best_two_process_speedup']:.2f}x)")
+        lo, hi = r["efficiency_range"]
+        print(f"{k}: alone {np.median(r['alone_per_s']):.0f}/s, beside another "
+              f"{np.median(r['beside_another_per_s']):.0f}/s, efficiency {r['efficiency']:.2f} "
+              f"(range {lo:.2f}-{hi:.2f}; "
+              f"best 2-process speed-up {r['best_two_process_speedup']:.2f}x)")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

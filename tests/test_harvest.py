@@ -70,9 +70,17 @@ def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:
 def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
     """A root that failed on a pick whose mushroom then fell from the hand leaves it lying in the
     bed; the camera sees it and a later pick may bin it. The judge must name it (not "no mushroom
-    there"), and must never name one already in the bin."""
-    from mushroom_harvest.pipeline import _truth_of
+    there") and say it was loose, and must never name one already in the bin."""
+    from types import SimpleNamespace
+
+    from mushroom_harvest.pipeline import Pick, _judge, _truth_of
     from mushroom_harvest.robot.world import RealWorld
+
+    def judged(world, mushroom_id: int, before: dict[int, bool]) -> Pick:  # type: ignore[no-untyped-def]
+        pick = Pick(index=1, detections=1, true_id=mushroom_id)
+        log = SimpleNamespace(peak_grip_N={mushroom_id: 2.0}, max_tracking_error_rad=0.0, detached=[])
+        _judge(world, pick, log, before, CFG)
+        return pick
 
     bed = generate_bed(2, 4, cluster_probability=0.0)
     with RealWorld(bed, CFG) as world:
@@ -83,9 +91,15 @@ def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
         assert not world.attached(a.spec.id) and not world.in_bin(a.spec.id)
         assert _truth_of(world, a.apex()) == a.spec.id          # loose in the bed: still itself
         assert _truth_of(world, a.apex() + np.array([0.05, 0.0, 0.0])) in (None, b.spec.id)
+        loose_before = {a.spec.id: False, b.spec.id: True}
+        assert judged(world, a.spec.id, {a.spec.id: True, b.spec.id: True}).status == "lost"   # its own pick
+        missed = judged(world, a.spec.id, loose_before)     # a later pick that left it lying
+        assert missed.status == "lost" and "lying loose" in missed.reason
         drop = world.bin_centre + np.array([0.0, 0.0, 0.02])
         world.world.p.resetBasePositionAndOrientation(a.body.uid, drop.tolist(), [0, 0, 0, 1])
         assert world.in_bin(a.spec.id)
+        binned = judged(world, a.spec.id, loose_before)
+        assert binned.status == "harvested" and "lying loose" in binned.reason
         assert _truth_of(world, a.apex()) is None                # binned: no longer a target
 
 

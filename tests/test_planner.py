@@ -168,6 +168,7 @@ def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...]) -
         coarse = master.rollouts(actions)[0]
         fine = np.array([master.apply(a) for a in actions[0]])
         np.testing.assert_array_equal(fine, [twin.apply(a) for a in actions[0]])  # no trace of the rollout
+        assert not np.array_equal(coarse, fine)   # the rollout did step coarsely
         s_y = cfg.mushroom.yield_stress_Pa
         fail_fine, fail_coarse = (int(np.argmax(q[:, Q["attached"]] < 0.5)) for q in (fine, coarse))
         assert not fine[-1, Q["attached"]] and not coarse[-1, Q["attached"]]

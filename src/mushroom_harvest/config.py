@@ -276,7 +276,8 @@ class Config:
             ratio = cfg.sim.control_dt_s / roll
             if roll < cfg.sim.physics_dt_s - 1e-12:
                 raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must be at least "
-                                  f"sim.physics_dt_s = {cfg.sim.physics_dt_s}")
+                                  f"sim.physics_dt_s = {cfg.sim.physics_dt_s} (a coarser master step needs "
+                                  f"this set too, or 0 for the master's step)")
             if abs(ratio - round(ratio)) > 1e-6:
                 raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must divide "
                                   f"sim.control_dt_s = {cfg.sim.control_dt_s}")

@@ -276,7 +276,7 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
                                         if seg.name == "uproot"), 1.0)
             if pick.true_id is not None:
                 fail = world.sim.failures[world.sim.mushrooms.index(world.sim.mushroom(pick.true_id))]
-                if fail is not None:
+                if fail is not None and attached_before.get(pick.true_id, False):   # not a loose one's old failure
                     pick.real_detach_s = round(fail.time_s - dict(marks)["uproot"], 4)
             pick.robot_s = log.sim_s
             _judge(world, pick, log, attached_before, cfg)
@@ -372,10 +372,13 @@ def _judge(world: Any, pick: Pick, log: Any, attached_before: dict[int, bool], c
     pick.collateral_detached = [i for i in log.detached if i != tid and attached_before.get(i, False)]
     pick.disturbed = [m.spec.id for m in world.sim.mushrooms
                       if m.spec.id != tid and m.attached and world.apex_shift_mm(m.spec.id) > cfg.harvest.disturbed_mm]
+    loose = not attached_before.get(tid, True)
     if pick.harvested:
         pick.status = "harvested"
-        if not attached_before.get(tid, True):
+        if loose:
             pick.reason = "it was lying loose: its root had failed on an earlier pick"
+    elif loose:
+        pick.status, pick.reason = "lost", "it was lying loose (its root had failed earlier) and did not reach the bin"
     elif pick.detached:
         pick.status, pick.reason = "lost", "the root failed but the mushroom did not reach the bin"
     else:

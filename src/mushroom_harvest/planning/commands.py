@@ -182,6 +182,7 @@ def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: in
                        f"{r.tilt_at_detach_deg or 0:.1f} deg, peak grip {r.peak_grip_force_N:.2f} N")
     summary = abtest_summary(results, results["A"][0].f_safe_N)
     summary["mushroom"] = scene.mushrooms[0].to_dict()
+    summary["config"] = cfg.to_dict()   # case B's; case A's differs only in the cap friction
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_abtest(results["A"][0], results["B"][0], out_dir / "fig7.png")
     click.echo(f"AB test: {summary['passed']}/{summary['of']} seeds as the paper (A pulls, B bends); "

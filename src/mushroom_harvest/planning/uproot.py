@@ -36,8 +36,8 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
                within 1.4 s.
 
 Rollouts step the engine at ``mppi.rollout_physics_dt_s`` (2 ms), the master at the paper's 1 ms:
-the samples are MPPI's model of the master, as coarse as keeps them within a few percent of it
-(tested), and the master that executes the plan is never stepped coarsely.
+the samples are MPPI's model of the master, as coarse as keeps their stresses within 10% of S_y
+of it (tested), and the master that executes the plan is never stepped coarsely.
 """
 
 from __future__ import annotations
