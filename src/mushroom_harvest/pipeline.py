@@ -314,11 +314,12 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
 
 
 def planning_config(cfg: Config, held: int = 0) -> Config:
-    """The master's configuration: the target planned against the strongest, softest root the
-    identified spread allows (``harvest.plan_yield_factor``), a stronger one again for each
-    earlier pick at this place whose root held (``retry_yield_gain``), and the most slippery cap
-    (``- friction_spread``): a plan that tears that root out and holds that cap on the way up does
-    so for every mushroom the spread allows."""
+    """The master's configuration: the target planned against a root stronger than any the spread
+    draws (``harvest.plan_yield_factor`` = 1.5, more than the spread's 1.2 because softer roots
+    also held plans made for the identified S_y), a stronger one again for each earlier pick at
+    this place whose root held (``retry_yield_gain``), and the most slippery cap
+    (``- friction_spread``): a plan that tears that root out and holds that cap on the way up
+    should do so for the mushrooms the spread draws."""
     from .robot.world import MIN_CAP_FRICTION
 
     h = cfg.harvest

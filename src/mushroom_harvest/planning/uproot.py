@@ -21,7 +21,7 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
                text reads it: penalise force *outside* the safe limit; eq. 6 as printed
                penalises force below it, which ``w_grip`` > 0 adds; off by default).
                F is the measured total normal force of the fingers, or the commanded squeeze where
-               that is larger (``cost.force_measure``): in the master a cap that slips half out of
+               that is larger (``cost.force_measure``): in the master a cap that slips partly out of
                the fingers feels less than the command; executed open loop on a cap held firmly,
                the same command squeezes it with all of it.
     C_stress = -w_sigma * sigma_VM while attached, -w_sigma * S_y once detached     (eq. 7)
