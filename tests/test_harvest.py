@@ -42,8 +42,8 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
 
 def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:
     """Target: the strongest root and the most slippery cap the spread allows (so the plan tears
-    it out and holds it for any true values); neighbours: the weakest, stiffest roots (so a plan
-    that spares them in the master spares them in the real world)."""
+    it out and holds it for any true values); neighbours: the weakest, stiffest roots (no true
+    neighbour's root is weaker or stiffer than its stand-in in the master)."""
     from mushroom_harvest.pipeline import fragile_neighbours, planning_config
     from mushroom_harvest.robot.world import perturb_materials
 
