@@ -20,6 +20,7 @@ from mushroom_harvest.planning.uproot import (
     WorkerPool,
     initial_plan,
     picking_cost,
+    start_grip_N,
 )
 from mushroom_harvest.planning.waypoints import extract_waypoints, max_deviation
 from mushroom_harvest.scene import single_mushroom_scene
@@ -105,7 +106,7 @@ def test_twist_is_bounded_in_speed_and_acceleration() -> None:
     cfg = Config().replace(mushroom={"cap_lateral_friction": 1.0})
     u = UprootSim(single_mushroom_scene(), 0, cfg)
     try:
-        u.close_on_cap(cfg.mppi.initial_grip_N)
+        u.close_on_cap()
         z0 = u.gripper.target.position[2]
         action = np.zeros(7)
         action[2], action[6] = 5.0, 2.0 / 3.0  # ask for 5 m/s up
@@ -128,7 +129,7 @@ def test_workers_reproduce_in_process_rollouts_through_a_detachment() -> None:
     cfg = Config().replace(mushroom={"cap_lateral_friction": 1.0})
     scene = single_mushroom_scene()
     master = UprootSim(scene, 0, cfg)
-    master.close_on_cap(cfg.mppi.initial_grip_N)
+    master.close_on_cap()
     pool = WorkerPool(scene, 0, cfg, workers=2)
     try:
         rng = np.random.default_rng(0)
@@ -164,7 +165,7 @@ def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...]) -
     master, twin = UprootSim(single_mushroom_scene(), 0, cfg), UprootSim(single_mushroom_scene(), 0, cfg)
     try:
         for u in (master, twin):
-            u.close_on_cap(cfg.mppi.initial_grip_N)
+            u.close_on_cap()
         coarse = master.rollouts(actions)[0]
         fine = np.array([master.apply(a) for a in actions[0]])
         np.testing.assert_array_equal(fine, [twin.apply(a) for a in actions[0]])  # no trace of the rollout
@@ -226,24 +227,57 @@ def test_a_cap_wider_than_the_gripper_is_refused() -> None:
 
 def test_initial_plan_holds_still_at_the_start_grip() -> None:
     cfg = Config()
-    plan = initial_plan(cfg)
+    plan = initial_plan(cfg, 1.5)
     assert plan.shape == (cfg.mppi.horizon, 7)
-    assert not plan[:, :6].any() and np.allclose(plan[:, 6] * cfg.gripper.f_safe_N, cfg.mppi.initial_grip_N)
+    assert not plan[:, :6].any() and np.allclose(plan[:, 6] * cfg.gripper.f_safe_N, 1.5)
+
+
+def test_start_grip_holds_the_weight_whatever_the_friction() -> None:
+    """F0 = s m g / mu_0 from the mushroom's mass, the same for case A and B; capped at f_safe;
+    a configured initial_grip_N overrides it; the master really closes with it."""
+    from mushroom_harvest.planning.commands import sized_mushroom
+
+    g = Config().sim.gravity_m_s2
+    for d in (0.038, 0.052):
+        spec = sized_mushroom(d).mushrooms[0]
+        grips = []
+        for mu in (1.0, 0.3):
+            cfg = Config().replace(mushroom={"cap_lateral_friction": mu})
+            mass = spec.mass_properties(cfg.mushroom).mass_kg
+            grips.append(start_grip_N(spec, cfg))
+            assert grips[-1] == pytest.approx(2.0 * mass * g / 0.3)
+        assert grips[0] == grips[1]
+    assert start_grip_N(sized_mushroom(0.038).mushrooms[0], Config()) < 1.0 < 2.0 < \
+        start_grip_N(sized_mushroom(0.052).mushrooms[0], Config())
+    big = sized_mushroom(0.065).mushrooms[0]
+    assert start_grip_N(big, Config()) == Config().gripper.f_safe_N
+    assert start_grip_N(big, Config().replace(mppi={"initial_grip_N": 1.2})) == 1.2
+    u = UprootSim(single_mushroom_scene(), 0, Config())
+    try:
+        u.close_on_cap()
+        assert u.gripper.grip_force_N == u.start_grip_N
+        assert u.sim.grip_forces(0).sum() == pytest.approx(u.start_grip_N, rel=0.05)
+    finally:
+        u.close()
 
 
 @pytest.mark.slow
-def test_reduced_ab_test_pull_at_high_friction_bend_at_low() -> None:
-    """Paper Fig. 7, reduced to 0.3 s of the maneuver (the failure comes at 0.05-0.09 s), at the
-    paper's 60 samples, seed 0 for both cases: the same planner, costs and start; only the cap
-    friction differs. (At 30 samples case B's bending leads axial stress by 1.8x, short of the 2x
-    of "bend": the margin is thin at 45 mm, README "The AB test".)"""
+@pytest.mark.parametrize("cap_diameter_m", [0.038, 0.052])
+def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float) -> None:
+    """Paper Fig. 7, reduced: stopped 20 ms after the root fails (0.05-0.15 s into the
+    maneuver), at the paper's 60 samples, seed 0 for both cases: the same planner, costs and
+    start; only the cap friction differs. The two ends of the harvest sizes the benchmark
+    checks; the small one is where a too-firm start grip made case B half a pull."""
+    from mushroom_harvest.planning.commands import sized_mushroom
     from mushroom_harvest.planning.planner import plan_uprooting
 
     results = {}
     for case, mu in (("A", 1.0), ("B", 0.3)):
-        cfg = Config().replace(mushroom={"cap_lateral_friction": mu}, mppi={"time_limit_s": 0.3})
-        results[case] = plan_uprooting(single_mushroom_scene(), 0, cfg, seed=0, workers=2)
+        cfg = Config().replace(mushroom={"cap_lateral_friction": mu})
+        results[case] = plan_uprooting(sized_mushroom(cap_diameter_m), 0, cfg, seed=0, workers=2,
+                                       stop_after_detach_s=0.02)
     a, b = results["A"], results["B"]
+    assert a.initial_grip_N == b.initial_grip_N
     limit = 1.05 * Config().gripper.f_safe_N
     assert a.detached and b.detached
     assert a.motion == "pull", a.stress_at_detach

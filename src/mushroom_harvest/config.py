@@ -194,7 +194,13 @@ class MppiConfig:
     max_angular_speed_rad_s: float = _field(1.0, "gripper angular speed bound (rad/s)", 0.0, 10.0)
     max_linear_accel_m_s2: float = _field(1.0, "gripper linear acceleration bound (m/s^2)", 0.0, 100.0)
     max_angular_accel_rad_s2: float = _field(10.0, "gripper angular acceleration bound (rad/s^2)", 0.0, 1000.0)
-    initial_grip_N: float = _field(2.0, "total grip force the master starts closed with (N)", 0.0, 100.0)
+    initial_grip_N: float = _field(
+        0.0, "total grip force the master starts closed with (N); 0: hold the mushroom's weight, "
+             "initial_grip_safety x m g / initial_grip_friction (at most f_safe)", 0.0, 100.0, lo_open=False)
+    initial_grip_safety: float = _field(2.0, "safety factor on the weight of the start grip", 0.0, 100.0)
+    initial_grip_friction: float = _field(
+        0.3, "cap friction the start grip assumes (a realistic cap's, the paper's 0.3), whatever the true one is: "
+             "the same start for every case", 0.0, 10.0)
     max_grip_N: float = _field(6.0, "upper bound of the planner's grip command: head-room above f_safe (N)",
                                0.0, 100.0)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
@@ -238,6 +244,10 @@ class HarvestConfig:
     drop_x_m: float = _field(-0.25, "drop-off point (a bin beside the bed), x (m)", -3.0, 3.0)
     drop_y_m: float = _field(-0.30, "drop-off point, y (m)", -3.0, 3.0)
     drop_z_m: float = _field(0.20, "TCP height at the drop-off (m)", 0.0, 2.0)
+    carry_grip_N: float = _field(
+        2.0, "least squeeze on a freed mushroom while the arm lifts and carries it to the bin (N); the plan's "
+             "last grip where higher (the transport shakes it more than the plan's slow lift)", 0.0, 100.0,
+        lo_open=False)
     rrt_time_s: float = _field(3.0, "time budget of one RRT-Connect query (s)", 0.0, 600.0)
     collision_margin_m: float = _field(0.005, "clearance the free-space motions keep from obstacles (m)", 0.0, 0.1,
                                        lo_open=False)

@@ -247,7 +247,7 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
                 uproot = UprootPlan(
                     waypoints=plan.waypoints, grip_t_s=np.asarray(plan.log.t_s[:-1]),
                     grip_N=grip_command_N(np.asarray(plan.log.actions)[:, 6], cfg),
-                    opening_m=grasp_opening_m(target_spec), initial_grip_N=cfg.mppi.initial_grip_N,
+                    opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
                     duration_s=float(plan.log.t_s[-1]))
                 try:
                     segments = pick_segments(model, world.arm.q(), uproot, target_spec, cfg,

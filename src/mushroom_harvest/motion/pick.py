@@ -225,9 +225,9 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
     # it starts where the plan left the hand, next to the neighbours: contact-free is the test
     segments.append(cartesian_line(model, q_up[-1], end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0))
     model.carry(target)
-    # carry with the plan's last grip, but never less than the grip the plan started from (the
-    # plan may relax the grip once the cap hangs still; the arm's transport shakes it more)
-    hold = max(float(grip[-1]), plan.initial_grip_N)
+    # carry with the plan's last grip, but never less than the start grip or harvest.carry_grip_N
+    # (the plan may relax the grip once the cap hangs still; the arm's transport shakes it more)
+    hold = max(float(grip[-1]), plan.initial_grip_N, h.carry_grip_N)
     segments[-1].grip_N = np.full(len(segments[-1].t), hold)
     yaw = float(Rotation.from_quat(end_q).as_euler("xyz")[2])
     drop_tcp = np.array([h.drop_x_m, h.drop_y_m, model.bed.casing_height + h.drop_z_m])

@@ -78,12 +78,14 @@ class PlanResult:
     reached_goal: bool
     updates: int
     bed_apex_z: float  # the target's apex height in the bed, the reference of every "lift"
+    initial_grip_N: float  # the squeeze the master started closed with (``start_grip_N``)
 
     def to_json(self) -> dict[str, Any]:
         return {
             "detached": self.detached, "detach_time_s": self.detach_time_s,
             "tilt_at_detach_deg": self.tilt_at_detach_deg, "lift_at_detach_mm": self.lift_at_detach_mm,
-            "peak_grip_force_N": self.peak_grip_force_N, "stress_at_detach": self.stress_at_detach,
+            "peak_grip_force_N": self.peak_grip_force_N, "initial_grip_N": self.initial_grip_N,
+            "stress_at_detach": self.stress_at_detach,
             "motion": self.motion, "reached_goal": self.reached_goal,
             "planning_wall_s": self.planning_wall_s, "sim_time_s": self.sim_time_s,
             "real_time_factor": self.sim_time_s / self.planning_wall_s if self.planning_wall_s > 0 else None,
@@ -114,14 +116,14 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
 def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
           progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float,
           stop_after_detach_s: float | None = None) -> PlanResult:
-    master.close_on_cap(cfg.mppi.initial_grip_N)
+    master.close_on_cap()
     if not master.mushroom.attached:
         raise ConfigError(f"mushroom {target_id} came free while the gripper closed on it "
-                          f"({cfg.mppi.initial_grip_N} N): check its material values")
+                          f"({master.start_grip_N:.2f} N): check its material values")
     t_start = master.sim.time_s
     pool = WorkerPool(sub, target_id, cfg, nworkers) if nworkers > 1 else None
     env = UprootEnv(master, pool)
-    mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=seed, initial_plan=initial_plan(cfg))
+    mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=seed, initial_plan=initial_plan(cfg, master.start_grip_N))
     log = PlanLog()
     log.t_s.append(0.0)
     log.quantities.append(master.quantities())
@@ -191,7 +193,8 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
         horizon=cfg.mppi.horizon, seed=seed, friction=master.mushroom.material.cap_lateral_friction,
         workers=nworkers, waypoints=waypoints, timing=timing, log=log, terms=terms,
         yield_stress_Pa=master.mushroom.material.yield_stress_Pa, f_safe_N=cfg.gripper.f_safe_N,
-        reached_goal=reached, updates=times.updates, bed_apex_z=float(master.mushroom.spec.apex[2]))
+        reached_goal=reached, updates=times.updates, bed_apex_z=float(master.mushroom.spec.apex[2]),
+        initial_grip_N=master.start_grip_N)
     return out
 
 

@@ -88,6 +88,26 @@ def grip_command_N(grip: np.ndarray | float, cfg: Config) -> np.ndarray:
     return np.clip(grip, 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N) * cfg.gripper.f_safe_N
 
 
+def start_grip_N(spec, cfg: Config) -> float:  # type: ignore[no-untyped-def]
+    """The squeeze the master starts closed with (``mppi.initial_grip_N``; 0 derives it).
+
+    Derived: the grip that holds the mushroom's weight with ``initial_grip_safety`` at the cap
+    friction ``initial_grip_friction`` (0.3), ``F0 = s m g / mu`` (total normal force of two
+    fingers whose friction carries the weight), at most f_safe; it is what a gripper closes with
+    before it knows how the root will give way. Any squeeze beyond it is the plan's choice.
+    It depends on the mushroom, never on the case: A (mu 1.0) and B (0.3) start alike. A fixed
+    2 N start (the earlier default) already let friction carry half of a 38 mm root's strength at
+    mu 0.3 before the planner could loosen it (the root fails 50-100 ms in), so the first steps,
+    not the plan, decided between pull and bend for small mushrooms.
+    """
+    m = cfg.mppi
+    if m.initial_grip_N > 0:
+        return float(m.initial_grip_N)
+    mass = spec.mass_properties(spec.material_config(cfg.mushroom)).mass_kg
+    hold = m.initial_grip_safety * mass * cfg.sim.gravity_m_s2 / m.initial_grip_friction
+    return float(min(hold, cfg.gripper.f_safe_N))
+
+
 def grip_height(spec) -> float:  # type: ignore[no-untyped-def]
     """How far up the stem axis the fingers hold a cap: the middle of its margin band (m)."""
     return spec.stem_height + margin_height(spec.cap_height) / 2.0
@@ -134,14 +154,15 @@ class UprootSim:
         self._neighbour_vm = 0.0
         self.goal = grip_point(spec) + np.array([0.0, 0.0, cfg.cost.goal_offset_m])
         self.twist = np.zeros(6)
+        self.start_grip_N = start_grip_N(spec, cfg)
         dt = cfg.sim.control_dt_s
         self._dv = np.array([cfg.mppi.max_linear_accel_m_s2] * 3 + [cfg.mppi.max_angular_accel_rad_s2] * 3) * dt
         self._vmax = np.array([cfg.mppi.max_linear_speed_m_s] * 3 + [cfg.mppi.max_angular_speed_rad_s] * 3)
 
     # -- start state
-    def close_on_cap(self, grip_N: float, settle_s: float = 0.3) -> None:
-        """The master's start: the gripper closed on the target cap."""
-        self.gripper.close(grip_N)
+    def close_on_cap(self, grip_N: float | None = None, settle_s: float = 0.3) -> None:
+        """The master's start: the gripper closed on the target cap (at ``start_grip_N`` by default)."""
+        self.gripper.close(self.start_grip_N if grip_N is None else grip_N)
         self.sim.settle(settle_s)
 
     # -- state
@@ -262,7 +283,7 @@ def _worker_main(conn: Connection, scene: Scene, target_id: int, cfg: Config) ->
     master's executed actions from the same start (the engine is deterministic, and an
     in-memory restore is exact), then rolling out its share of the samples."""
     usim = UprootSim(scene, target_id, cfg)
-    usim.close_on_cap(cfg.mppi.initial_grip_N)
+    usim.close_on_cap()
     shadow = usim.save()
     try:
         while True:
@@ -443,8 +464,8 @@ def resolve_workers(requested: int) -> int:
     return (os.cpu_count() or 1) if requested == 0 else requested
 
 
-def initial_plan(cfg: Config) -> np.ndarray:
-    """The mean plan MPPI starts from: hold still, keep the start grip."""
+def initial_plan(cfg: Config, grip_N: float) -> np.ndarray:
+    """The mean plan MPPI starts from: hold still, keep the start grip ``grip_N``."""
     plan = np.zeros((cfg.mppi.horizon, 7))
-    plan[:, 6] = cfg.mppi.initial_grip_N / cfg.gripper.f_safe_N
+    plan[:, 6] = grip_N / cfg.gripper.f_safe_N
     return plan
