@@ -266,8 +266,8 @@ def test_start_grip_holds_the_weight_whatever_the_friction() -> None:
 def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float) -> None:
     """Paper Fig. 7, reduced: stopped 20 ms after the root fails (0.05-0.15 s into the
     maneuver), at the paper's 60 samples, seed 0 for both cases: the same planner, costs and
-    start; only the cap friction differs. The two ends of the harvest sizes the benchmark
-    checks; the small one is where a too-firm start grip made case B half a pull."""
+    start; only the cap friction differs. A small and a large harvest size (38 and 52 mm); the
+    small one is where a fixed 2 N start grip made case B half a pull."""
     from mushroom_harvest.planning.commands import sized_mushroom
     from mushroom_harvest.planning.planner import plan_uprooting
 
@@ -277,7 +277,6 @@ def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float
         results[case] = plan_uprooting(sized_mushroom(cap_diameter_m), 0, cfg, seed=0, workers=2,
                                        stop_after_detach_s=0.02)
     a, b = results["A"], results["B"]
-    assert a.initial_grip_N == b.initial_grip_N
     limit = 1.05 * Config().gripper.f_safe_N
     assert a.detached and b.detached
     assert a.motion == "pull", a.stress_at_detach

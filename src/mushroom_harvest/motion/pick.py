@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ..config import Config
+from ..config import Config, ConfigError
 from ..planning.waypoints import Waypoint
 from ..robot.panda import PARK_Q
 from ..scene import MushroomSpec
@@ -183,6 +183,9 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
     """Every segment of one pick, from the arm's configuration ``q_now``; raises UnreachableError.
     ``others``: the other estimated mushrooms (the lift clears their tops)."""
     h = cfg.harvest
+    if h.carry_grip_N > cfg.gripper.f_safe_N:
+        raise ConfigError(f"harvest.carry_grip_N = {h.carry_grip_N}: above gripper.f_safe_N = "
+                          f"{cfg.gripper.f_safe_N} it would bruise every mushroom it carries")
     wp0 = plan.waypoints[0]
     grasp_p, grasp_q = np.asarray(wp0.position), np.asarray(wp0.orientation)
     pre_p = grasp_p + np.array([0.0, 0.0, h.approach_height_m])

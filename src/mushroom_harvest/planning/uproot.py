@@ -97,7 +97,7 @@ def start_grip_N(spec, cfg: Config) -> float:  # type: ignore[no-untyped-def]
     before it knows how the root will give way. Any squeeze beyond it is the plan's choice.
     It depends on the mushroom, never on the case: A (mu 1.0) and B (0.3) start alike. A fixed
     2 N start (the earlier default) already let friction carry half of a 38 mm root's strength at
-    mu 0.3 before the planner could loosen it (the root fails 50-100 ms in), so the first steps,
+    mu 0.3 before the planner could loosen it (the root fails 50-120 ms in), so the first steps,
     not the plan, decided between pull and bend for small mushrooms.
     """
     m = cfg.mppi
@@ -161,7 +161,8 @@ class UprootSim:
 
     # -- start state
     def close_on_cap(self, grip_N: float | None = None, settle_s: float = 0.3) -> None:
-        """The master's start: the gripper closed on the target cap (at ``start_grip_N`` by default)."""
+        """The master's start: the gripper closed on the target cap at ``start_grip_N``; an explicit
+        ``grip_N`` is for a sim without rollout workers (they always close at ``start_grip_N``)."""
         self.gripper.close(self.start_grip_N if grip_N is None else grip_N)
         self.sim.settle(settle_s)
 
