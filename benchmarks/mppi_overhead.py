@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from mushroom_harvest.config import Config
-from mushroom_harvest.planning import MPPI, MppiSettings, twist_grip_bounds
+from mushroom_harvest.planning import MPPI, MppiSettings
+from mushroom_harvest.task import twist_grip_bounds
 
 
 class CheapEnv:

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from mushroom_harvest.config import Config
+from mushroom_harvest.hand import top_down
 from mushroom_harvest.mushroom.geometry import margin_height
 from mushroom_harvest.scene import generate_bed, single_mushroom_scene
-from mushroom_harvest.sim.gripper import top_down
 from mushroom_harvest.sim.world import BedSim
 
 

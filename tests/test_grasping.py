@@ -25,11 +25,11 @@ from mushroom_harvest.grasping.network import NetConfig, VgnNet, load_checkpoint
 from mushroom_harvest.grasping.train import TrainSettings, rotate_grid, scene_labels, train
 from mushroom_harvest.grasping.trial import GraspTrialSim
 from mushroom_harvest.grasping.vgn import SHIPPED_CHECKPOINT, VgnDetector, VgnSettings, process, select
+from mushroom_harvest.hand import TCP_OFFSET_M, top_down
 from mushroom_harvest.perception.estimate import Detection
 from mushroom_harvest.perception.fusion import Fusion, VgnGrid
 from mushroom_harvest.planning.uproot import grip_point as bed_grip_point
 from mushroom_harvest.scene import Bed, Scene, default_mushroom, single_mushroom_scene
-from mushroom_harvest.sim.gripper import TCP_OFFSET_M, top_down
 
 # ----------------------------------------------------------------------------- the grasp value
 

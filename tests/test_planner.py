@@ -151,10 +151,11 @@ def test_workers_reproduce_in_process_rollouts_through_a_detachment() -> None:
         master.close()
 
 
+@pytest.mark.parametrize("engine", ["pybullet", "mujoco"])
 @pytest.mark.parametrize(("mu", "twist"), [(1.0, (0.0, 0.0, 0.06, 0.0, 0.0, 0.0)),     # a pull
                                            # a bend: 0.9 rad/s about the root, v = w x (TCP - root)
                                            (0.3, (0.032, 0.0, 0.005, 0.0, 0.9, 0.0))])
-def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...]) -> None:
+def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...], engine: str) -> None:
     """The samples step at mppi.rollout_physics_dt_s (2 ms), the master at 1 ms: the same actions
     must give the same maneuver (failure within one control step, stresses within 10% of S_y,
     the cap within 0.5 mm), and a rollout must leave the master's own stepping untouched."""
@@ -162,7 +163,9 @@ def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...]) -
     assert cfg.mppi.rollout_physics_dt_s == 2 * cfg.sim.physics_dt_s
     action = np.r_[twist, 2.4 / cfg.gripper.f_safe_N]
     actions = np.tile(action, (1, 30, 1))
-    master, twin = UprootSim(single_mushroom_scene(), 0, cfg), UprootSim(single_mushroom_scene(), 0, cfg)
+    from mushroom_harvest.planning.planner import make_master
+
+    master, twin = (make_master(engine, single_mushroom_scene(), 0, cfg, 1) for _ in range(2))
     try:
         for u in (master, twin):
             u.close_on_cap()
@@ -262,8 +265,9 @@ def test_start_grip_holds_the_weight_whatever_the_friction() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("engine", ["pybullet", "mujoco"])
 @pytest.mark.parametrize("cap_diameter_m", [0.038, 0.052])
-def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float) -> None:
+def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float, engine: str) -> None:
     """Paper Fig. 7, reduced: stopped 20 ms after the root fails (0.05-0.15 s into the
     maneuver), at the paper's 60 samples, seed 0 for both cases: the same planner, costs and
     start; only the cap friction differs. A small and a large harvest size (38 and 52 mm); the
@@ -275,8 +279,9 @@ def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float
     for case, mu in (("A", 1.0), ("B", 0.3)):
         cfg = Config().replace(mushroom={"cap_lateral_friction": mu})
         results[case] = plan_uprooting(sized_mushroom(cap_diameter_m), 0, cfg, seed=0, workers=2,
-                                       stop_after_detach_s=0.02)
+                                       stop_after_detach_s=0.02, engine=engine)
     a, b = results["A"], results["B"]
+    assert a.engine == b.engine == engine
     limit = 1.05 * Config().gripper.f_safe_N
     assert a.detached and b.detached
     assert a.motion == "pull", a.stress_at_detach

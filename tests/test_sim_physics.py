@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mushroom_harvest.config import Config
+from mushroom_harvest.hand import top_down
 from mushroom_harvest.mushroom.geometry import margin_height
 from mushroom_harvest.mushroom.model import (
     RootSection,
@@ -17,7 +18,6 @@ from mushroom_harvest.mushroom.model import (
 from mushroom_harvest.scene import default_mushroom, generate_bed, single_mushroom_scene
 from mushroom_harvest.sim.bullet import Pose
 from mushroom_harvest.sim.experiments import measure_stiffness, ramp_load
-from mushroom_harvest.sim.gripper import top_down
 from mushroom_harvest.sim.world import BedSim
 
 

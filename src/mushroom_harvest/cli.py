@@ -116,13 +116,15 @@ def sim_cmd(config_path: str | None, scene_path: str | None, target: int | None,
 @click.option("--samples", type=click.IntRange(1, 100000), default=None, help="MPPI samples (default 60, Table III)")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--video/--no-video", default=True, show_default=True)
-def demo_cmd(out: str, samples: int | None, seed: int, video: bool) -> None:
+@click.option("--engine", type=click.Choice(["mujoco", "pybullet"]), default=None,
+              help="physics engine of the planner (default: config mppi.engine)")
+def demo_cmd(out: str, samples: int | None, seed: int, video: bool, engine: str | None) -> None:
     """The main job: the whole harvesting loop (Algorithm 1) on the bed shipped with the package.
     Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome)
     and OUT/harvest.mp4 (the real-world run)."""
     from .harvest_commands import configured, demo_scene, echo_summary, run_harvest
 
-    cfg = configured(None, samples, None)
+    cfg = configured(None, samples, None, engine)
     summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo")
     echo_summary(summary, out)
 

@@ -204,7 +204,9 @@ class MppiConfig:
     max_grip_N: float = _field(6.0, "upper bound of the planner's grip command: head-room above f_safe (N)",
                                0.0, 100.0)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
-    workers: int = _field(0, "rollout worker processes; 0 = one per CPU core", -1, 256)
+    workers: int = _field(0, "rollout worker processes (PyBullet) or threads (MuJoCo); 0 = one per CPU core", -1, 256)
+    engine: str = _field("pybullet", "physics engine of the planner's master and rollouts (the real world of the "
+                         "harvesting loop is always PyBullet's Panda)", choices=("pybullet", "mujoco"))
     rollout_physics_dt_s: float = _field(
         0.002, "physics time step of the sampling rollouts (s); the master (the plan) always steps at "
                "sim.physics_dt_s. 0 = the master's step", 0.0, 0.1, lo_open=False)

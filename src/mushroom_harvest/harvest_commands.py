@@ -21,8 +21,11 @@ def demo_scene() -> Scene:
         return load_scene(path)
 
 
-def configured(config_path: str | None, samples: int | None, detector: str | None) -> Config:
+def configured(config_path: str | None, samples: int | None, detector: str | None,
+               engine: str | None = None) -> Config:
     cfg = load_config(config_path) if config_path else Config()
+    if engine is not None:
+        cfg = cfg.replace(mppi={"engine": engine})
     if samples is not None:
         cfg = cfg.replace(mppi={"samples": samples})
     if detector is not None:
@@ -50,6 +53,7 @@ def run_harvest(scene: Scene, cfg: Config, out: Path, seed: int, video: bool, wo
         result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers)
     summary = result.summary()
     summary["seed"] = seed
+    summary["engine"] = cfg.mppi.engine
     write_json(out / "summary.json", summary)
     video_name = None
     if video and result.frames:
@@ -80,6 +84,8 @@ _common = [
                  help="grasp detector (default: config harvest.detector)"),
     click.option("--workers", type=int, default=None, help="rollout processes (default: one per core)"),
     click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None),
+    click.option("--engine", type=click.Choice(["mujoco", "pybullet"]), default=None,
+                 help="physics engine of the planner (default: config mppi.engine)"),
 ]
 
 
@@ -95,9 +101,9 @@ def common(f):  # type: ignore[no-untyped-def]
 @common
 @click.option("--out", type=click.Path(file_okay=False), required=True)
 def harvest_cmd(scene_path: str, video: bool, seed: int, samples: int | None, detector: str | None,
-                workers: int | None, config_path: str | None, out: str) -> None:
+                workers: int | None, config_path: str | None, engine: str | None, out: str) -> None:
     """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left."""
-    cfg = configured(config_path, samples, detector)
+    cfg = configured(config_path, samples, detector, engine)
     summary = run_harvest(load_scene(scene_path), cfg, Path(out), seed, video, workers)
     echo_summary(summary, out)
 
@@ -110,11 +116,12 @@ def harvest_cmd(scene_path: str, video: bool, seed: int, samples: int | None, de
 @common
 @click.option("--out", type=click.Path(file_okay=False), required=True)
 def eval_cmd(beds: int, min_mushrooms: int, max_mushrooms: int, singles: bool, seed: int, samples: int | None,
-             detector: str | None, workers: int | None, config_path: str | None, out: str) -> None:
+             detector: str | None, workers: int | None, config_path: str | None, engine: str | None,
+             out: str) -> None:
     """The harvesting loop over generated beds, aggregated (success, bruises, collateral, time split)."""
     if min_mushrooms > max_mushrooms:
         raise ConfigError(f"--min-mushrooms {min_mushrooms} > --max-mushrooms {max_mushrooms}")
-    cfg = configured(config_path, samples, detector)
+    cfg = configured(config_path, samples, detector, engine)
     agg = evaluate_beds(cfg, beds, seed, Path(out), singles, min_mushrooms, max_mushrooms, workers,
                         lambda summary, folder: echo_summary(summary, str(folder)))
     click.echo(f"{agg['mushrooms']} mushrooms on {beds} beds: success {agg['success_rate']:.1%}, harvested "

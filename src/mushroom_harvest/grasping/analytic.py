@@ -23,10 +23,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..config import Config
+from ..hand import FINGER_JOINT_Z_M, HAND_HALF_EXTENTS, TCP_OFFSET_M
 from ..mushroom.geometry import margin_height
 from ..perception.estimate import Detection
 from ..perception.fusion import Fusion
-from ..sim.gripper import FINGER_JOINT_Z_M, HAND_HALF_EXTENTS, TCP_OFFSET_M
 from .grasp import Grasp, top_down_orientation
 
 SWEEP_M = 0.2   # the finger volumes reach this far above their grasp pose (the approach from above)

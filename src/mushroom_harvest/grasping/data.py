@@ -50,8 +50,8 @@ import numpy as np
 import yaml
 
 from ..config import Config, ConfigError
+from ..hand import FINGER_JOINT_Z_M, TCP_OFFSET_M
 from ..scene import Scene, generate_bed, scene_from_dict
-from ..sim.gripper import FINGER_JOINT_Z_M, TCP_OFFSET_M
 from .grasp import Grasp, frame_from_approach
 from .trial import GraspTrialSim
 

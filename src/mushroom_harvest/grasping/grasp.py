@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..hand import TCP_OFFSET_M
 from ..sim.bullet import Pose
-from ..sim.gripper import TCP_OFFSET_M
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,11 @@ import pybullet
 from scipy.spatial.transform import Rotation
 
 from ..config import Config
+from ..hand import TCP_OFFSET_M
 from ..robot.panda import ARM_JOINTS, ARM_LINKS, HAND_LINK, LIMITS, load_panda
 from ..scene import Bed, MushroomSpec
 from ..sim.bullet import Body, Pose, World
-from ..sim.gripper import TCP_OFFSET_M, Gripper
+from ..sim.gripper import Gripper
 
 IK_POSITION_TOL_M = 5e-4
 IK_ANGLE_TOL_DEG = 0.5

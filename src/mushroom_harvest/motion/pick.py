@@ -24,10 +24,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..config import Config, ConfigError
+from ..hand import top_down
 from ..planning.waypoints import Waypoint
 from ..robot.panda import PARK_Q
 from ..scene import MushroomSpec
-from ..sim.gripper import top_down
 from .model import ArmModel, UnreachableError
 from .rrt import plan_joint_path
 from .trajectory import Segment, check_limits, stretch_to_limits, time_dense_path, time_joint_path

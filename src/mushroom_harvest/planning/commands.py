@@ -46,9 +46,11 @@ def _scene_and_target(scene_path: str | None, target: int | None) -> tuple[Scene
 
 
 def _configured(config_path: str | None, friction: float | None, samples: int | None,
-                horizon: int | None) -> Config:
+                horizon: int | None, engine: str | None = None) -> Config:
     cfg = load_config(config_path)
     mppi: dict[str, Any] = {}
+    if engine is not None:
+        mppi["engine"] = engine
     if samples is not None:
         mppi["samples"] = samples
     if horizon is not None:
@@ -90,13 +92,15 @@ def write_plan(result: PlanResult, out: Path, video: bool) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=int, default=None, help="rollout processes (default: config, 0 = one per core)")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None)
-@click.option("--video/--no-video", default=False, help="render the master simulation to DIR/plan.mp4")
+@click.option("--engine", type=click.Choice(["mujoco", "pybullet"]), default=None,
+              help="physics engine of the planner (default: config mppi.engine)")
+@click.option("--video/--no-video", default=False, help="render the master simulation to DIR/plan.mp4 (PyBullet)")
 @click.option("--out", type=click.Path(file_okay=False), required=True)
 def plan_cmd(scene_path: str | None, target: int | None, friction: float | None, samples: int | None,
-             horizon: int | None, seed: int, workers: int | None, config_path: str | None, video: bool,
-             out: str) -> None:
+             horizon: int | None, seed: int, workers: int | None, config_path: str | None, engine: str | None,
+             video: bool, out: str) -> None:
     """Plan the uprooting of one mushroom with MPPI; write plan.json, plan.png (and plan.mp4)."""
-    cfg = _configured(config_path, friction, samples, horizon)
+    cfg = _configured(config_path, friction, samples, horizon, engine)
     scene, target_id = _scene_and_target(scene_path, target)
     bar, callback = _progress_bar(f"planning mushroom {target_id}")
     with bar:
@@ -155,9 +159,11 @@ def sized_mushroom(cap_diameter_m: float) -> Scene:
 @click.option("--horizon", type=int, default=None, help="MPPI horizon T (default 20)")
 @click.option("--workers", type=int, default=None)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None)
+@click.option("--engine", type=click.Choice(["mujoco", "pybullet"]), default=None,
+              help="physics engine of the planner (default: config mppi.engine)")
 @click.option("--out", type=click.Path(file_okay=False), required=True)
 def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: int | None,
-               workers: int | None, config_path: str | None, out: str) -> None:
+               workers: int | None, config_path: str | None, engine: str | None, out: str) -> None:
     """The paper's AB test: case A cap friction 1.0, case B 0.3, all else equal, over seeds."""
     from ..report.plots import plot_abtest
 
@@ -169,9 +175,9 @@ def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: in
     results: dict[str, list[PlanResult]] = {"A": [], "B": []}
     for seed in range(seeds):
         for case, mu in (("A", 1.0), ("B", 0.3)):
-            cfg = _configured(config_path, mu, samples, horizon)
+            cfg = _configured(config_path, mu, samples, horizon, engine)
             bar, callback = _progress_bar(f"seed {seed} case {case} (mu {mu})")
-            frames = seed == 0  # key frames for the Fig. 7-like figure
+            frames = seed == 0 and cfg.mppi.engine == "pybullet"  # key frames for the Fig. 7-like figure
             with bar:
                 r = plan_uprooting(scene, target, cfg, seed=seed,
                                    workers=cfg.mppi.workers if workers is None else workers, progress=callback,
@@ -181,6 +187,7 @@ def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: in
             click.echo(f"  seed {seed} case {case}: {r.motion or 'not detached'}, tilt "
                        f"{r.tilt_at_detach_deg or 0:.1f} deg, peak grip {r.peak_grip_force_N:.2f} N")
     summary = abtest_summary(results, results["A"][0].f_safe_N)
+    summary["engine"] = cfg.mppi.engine
     summary["mushroom"] = scene.mushrooms[0].to_dict()
     summary["config"] = cfg.to_dict()   # case B's; case A's differs only in the cap friction
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))

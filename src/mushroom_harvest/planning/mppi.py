@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import ConfigError, MppiConfig
-from .interface import RolloutEnv, twist_grip_sigma
+from ..task import twist_grip_sigma
+from .interface import RolloutEnv
 from .sampling import SAMPLING_METHODS, NoiseSampler, make_sampler
 
 

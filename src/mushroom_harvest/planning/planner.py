@@ -19,20 +19,21 @@ import numpy as np
 from ..config import Config, ConfigError
 from ..mushroom.model import classify_motion
 from ..scene import Scene
-from .mppi import MPPI, MppiSettings
-from .uproot import (
+from ..task import (
     QUANTITY_NAMES,
     CostTerms,
     Q,
     UprootEnv,
-    UprootSim,
-    WorkerPool,
     initial_plan,
     picking_cost,
     planning_scene,
     resolve_workers,
 )
+from .mppi import MPPI, MppiSettings
 from .waypoints import Waypoint, extract_waypoints
+
+#: The physics engines the planner can plan in (``--engine``).
+ENGINES: tuple[str, ...] = ("mujoco", "pybullet")
 
 #: progress(step, total_steps, executed step cost, von Mises stress (Pa), detached)
 Progress = Callable[[int, int, float, float, bool], None]
@@ -79,6 +80,7 @@ class PlanResult:
     updates: int
     bed_apex_z: float  # the target's apex height in the bed, the reference of every "lift"
     initial_grip_N: float  # the squeeze the master started closed with (``start_grip_N``)
+    engine: str = "pybullet"
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -89,7 +91,8 @@ class PlanResult:
             "motion": self.motion, "reached_goal": self.reached_goal,
             "planning_wall_s": self.planning_wall_s, "sim_time_s": self.sim_time_s,
             "real_time_factor": self.sim_time_s / self.planning_wall_s if self.planning_wall_s > 0 else None,
-            "samples": self.samples, "horizon": self.horizon, "seed": self.seed, "cap_friction": self.friction,
+            "engine": self.engine, "samples": self.samples, "horizon": self.horizon, "seed": self.seed,
+            "cap_friction": self.friction,
             "workers": self.workers, "updates": self.updates, "timing_s": self.timing,
             "waypoints": [w.as_dict() for w in self.waypoints],
         }
@@ -97,15 +100,22 @@ class PlanResult:
 
 def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, workers: int = 0,
                    progress: Progress | None = None, video_every: int = 0, run_full: bool = False,
-                   camera: Any = None, stop_after_detach_s: float | None = None) -> PlanResult:
+                   camera: Any = None, stop_after_detach_s: float | None = None,
+                   engine: str | None = None) -> PlanResult:
     """Plan the uprooting of ``target_id``; ``run_full`` carries on to the time limit after the
     goal is reached (for benchmarks); ``video_every`` > 0 renders the master every n steps;
     ``stop_after_detach_s`` ends the plan that long after the root failed, before the goal (the
-    harvesting loop lifts the freed mushroom with a motion of its own)."""
+    harvesting loop lifts the freed mushroom with a motion of its own). ``engine`` is the physics
+    engine of the master and its rollouts (``ENGINES``): PyBullet's rollouts run in ``workers``
+    processes, MuJoCo's in as many threads of one batched C rollout; None: ``mppi.engine``."""
     wall0 = time.perf_counter()
+    engine = cfg.mppi.engine if engine is None else engine
     nworkers = resolve_workers(workers)
     sub = planning_scene(scene, target_id)
-    master = UprootSim(sub, target_id, cfg)
+    master = make_master(engine, sub, target_id, cfg, nworkers)
+    if video_every and engine != "pybullet":
+        master.close()
+        raise ConfigError(f"--video renders the PyBullet master; with --engine {engine} plan without it")
     try:
         return _plan(master, sub, target_id, cfg, seed, nworkers, progress, video_every, run_full, camera, wall0,
                      stop_after_detach_s)
@@ -113,15 +123,32 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
         master.close()
 
 
-def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
+def make_master(engine: str, scene: Scene, target_id: int, cfg: Config, workers: int) -> Any:
+    """The master simulation of the uprooting task in ``engine`` (each engine imported only here)."""
+    if engine == "pybullet":
+        from .uproot import UprootSim
+
+        return UprootSim(scene, target_id, cfg)
+    if engine == "mujoco":
+        from ..mjsim.uproot import MjUprootSim
+
+        return MjUprootSim(scene, target_id, cfg, threads=workers)
+    raise ConfigError(f"--engine = {engine!r}: must be one of {', '.join(ENGINES)}")
+
+
+def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
           progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float,
           stop_after_detach_s: float | None = None) -> PlanResult:
     master.close_on_cap()
-    if not master.mushroom.attached:
+    if not master.attached:
         raise ConfigError(f"mushroom {target_id} came free while the gripper closed on it "
                           f"({master.start_grip_N:.2f} N): check its material values")
-    t_start = master.sim.time_s
-    pool = WorkerPool(sub, target_id, cfg, nworkers) if nworkers > 1 else None
+    t_start = master.time_s
+    pool = None
+    if nworkers > 1 and master.engine == "pybullet":
+        from .uproot import WorkerPool
+
+        pool = WorkerPool(sub, target_id, cfg, nworkers)
     env = UprootEnv(master, pool)
     mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=seed, initial_plan=initial_plan(cfg, master.start_grip_N))
     log = PlanLog()
@@ -134,7 +161,7 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
     def frame() -> None:
         if camera is not None:
             log.frames.append(camera.rgb(master.sim.world))
-            log.frame_t_s.append(master.sim.time_s - t_start)
+            log.frame_t_s.append(master.time_s - t_start)
 
     if video_every:
         frame()
@@ -145,7 +172,7 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
             q = master.apply(result.action)
             if pool is not None:
                 pool.record(result.action, q)
-            log.t_s.append(master.sim.time_s - t_start)
+            log.t_s.append(master.time_s - t_start)
             log.quantities.append(q)
             log.actions.append(result.action)
             log.best_cost.append(result.stats.cost_min)
@@ -153,23 +180,23 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
                 frame()
             attached = q[Q["attached"]] > 0.5
             if progress is not None:
-                c = picking_cost(q[None, None], master.goal, cfg, master.mushroom.material.yield_stress_Pa).total
+                c = picking_cost(q[None, None], master.goal, cfg, master.yield_stress_Pa).total
                 progress(k + 1, steps, float(c[0, 0]), float(q[Q["von_mises_Pa"]]), not attached)
             if not attached and np.linalg.norm(master.goal - q[3:6]) < cfg.cost.goal_tolerance_m:
                 reached = True
                 if not run_full:
                     break
-            fail = master.sim.failures[master.index]
+            fail = master.failure
             if (stop_after_detach_s is not None and fail is not None
-                    and master.sim.time_s - fail.time_s >= stop_after_detach_s - 1e-9):
+                    and master.time_s - fail.time_s >= stop_after_detach_s - 1e-9):
                 break
     finally:
         if pool is not None:
             pool.close()
     wall = time.perf_counter() - wall0
     qa = log.array()
-    terms = picking_cost(qa, master.goal, cfg, master.mushroom.material.yield_stress_Pa)
-    fail = master.sim.failures[master.index]
+    terms = picking_cost(qa, master.goal, cfg, master.yield_stress_Pa)
+    fail = master.failure
     detach_t = None if fail is None else fail.time_s - t_start
     keep: dict[int, str] = {0: "contact"}
     if detach_t is not None:  # the first logged pose after the failing physics step
@@ -182,7 +209,8 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
     motion = None if fail is None else classify_motion(fail.axial_Pa, fail.bending_Pa, fail.torsion_Pa)
     times = env.times
     timing = {"total": wall, "rollouts": times.rollout_s, "stepping": times.stepping_s,
-              "state_sync": times.sync_s, "inter_process": times.ipc_s, "cost": times.cost_s,
+              "failure_handling": times.failure_s, "state_sync": times.sync_s, "inter_process": times.ipc_s,
+              "cost": times.cost_s,
               "planner": planner_s}
     out = PlanResult(
         detached=fail is not None, detach_time_s=detach_t,
@@ -190,12 +218,12 @@ def _plan(master: UprootSim, sub: Scene, target_id: int, cfg: Config, seed: int,
         lift_at_detach_mm=None if fail is None else fail.apex_rise_m * 1e3,
         peak_grip_force_N=float(qa[:, Q["grip_N"]].max()), stress_at_detach=stress, motion=motion,
         planning_wall_s=wall, sim_time_s=float(log.t_s[-1]), samples=cfg.mppi.samples,
-        horizon=cfg.mppi.horizon, seed=seed, friction=master.mushroom.material.cap_lateral_friction,
+        horizon=cfg.mppi.horizon, seed=seed, friction=master.cap_friction,
         workers=nworkers, waypoints=waypoints, timing=timing, log=log, terms=terms,
-        yield_stress_Pa=master.mushroom.material.yield_stress_Pa, f_safe_N=cfg.gripper.f_safe_N,
-        reached_goal=reached, updates=times.updates, bed_apex_z=float(master.mushroom.spec.apex[2]),
-        initial_grip_N=master.start_grip_N)
+        yield_stress_Pa=master.yield_stress_Pa, f_safe_N=cfg.gripper.f_safe_N,
+        reached_goal=reached, updates=times.updates, bed_apex_z=float(master.bed_apex_z),
+        initial_grip_N=master.start_grip_N, engine=master.engine)
     return out
 
 
-__all__ = ["QUANTITY_NAMES", "PlanLog", "PlanResult", "plan_uprooting"]
+__all__ = ["ENGINES", "QUANTITY_NAMES", "PlanLog", "PlanResult", "plan_uprooting"]

@@ -1,39 +1,8 @@
-"""The uprooting task: PyBullet rollouts of the gripper on a mushroom, and the picking cost.
+"""The uprooting task in PyBullet: the gripper on a mushroom in ``sim/``, and rollout workers.
 
-This module is the only place where the planner's abstract actions meet the engine. The MPPI
-planner (``mppi.py``) sees only ``UprootEnv``, a ``RolloutEnv``.
-
-Action space (U = 7, ``interface.ACTION_NAMES``)
-    ``(vx, vy, vz)`` the TCP's linear velocity in the world frame (m/s) and ``(wx, wy, wz)`` the
-    hand's angular velocity about the TCP in the world frame (rad/s), each bounded by the gentle-
-    picking limits of ``MppiConfig`` (0.1 m/s, 1 rad/s) and rate-limited by its acceleration
-    bounds; then ``grip``, the commanded total squeeze in units of f_safe (``F = grip * f_safe``,
-    bounded to ``[0, max_grip_N / f_safe]``). Table III's sigma ``[diag(0.1), 0.05]`` is the noise
-    std: 0.1 m/s or rad/s on each twist component, 0.05 f_safe (0.15 N) on the grip.
-    The twist is integrated into the flange constraint's *target* pose each control step, so the
-    hand's lag behind its target does not accumulate.
-
-Cost per control step (eq. 4-7, weights of ``CostConfig``)
-    C_dist   = w_d ||p_EE - p_M|| + w_Mp ||p_G - p_M||                          (eq. 5)
-               p_EE the TCP, p_M the centre of the cap's margin (where it is held), p_G the cap's
-               start position raised by ``goal_offset_m``
-    C_force  = w_f * F if F > f_safe else w_grip * F                             (eq. 6, as the
-               text reads it: penalise force *outside* the safe limit; eq. 6 as printed
-               penalises force below it, which ``w_grip`` > 0 adds; off by default).
-               F is the measured total normal force of the fingers, or the commanded squeeze where
-               that is larger (``cost.force_measure``): in the master a cap that slips partly out of
-               the fingers feels less than the command; executed open loop on a cap held firmly,
-               the same command squeezes it with all of it.
-    C_stress = -w_sigma * sigma_VM while attached, -w_sigma * S_y once detached     (eq. 7)
-               Held at S_y after failure so that the reward does not vanish at success (the
-               literal eq. 7 teaches the planner to hold the root just below yield).
-    C_neigh  = w_n * max_n(sigma_VM,n) / S_y + w_nd * (neighbours torn out)       (not in the paper)
-               The master holds the target's neighbours; the paper's cost ignores them, so a bend
-               may as well push into one and tear it out. The tear-out count (w_nd = 5 per step by
-               default) makes sparing them part of the optimum; a single mushroom (the paper's AB
-               test) has no neighbours and the paper's cost. The stress share is off by default:
-               at w_n = 1 the plan for a 54 mm cap beside a neighbour no longer reached its goal
-               within 1.4 s.
+The task itself (action space, recorded quantities, the picking cost eq. 4-7, ``UprootEnv``) is
+engine-free and lives in ``mushroom_harvest.task``; this module is its PyBullet engine, the
+MuJoCo engine is ``mushroom_harvest.mjsim``. Its names are re-exported here for its users.
 
 Rollouts step the engine at ``mppi.rollout_physics_dt_s`` (2 ms), the master at the paper's 1 ms:
 the samples are MPPI's model of the master, as coarse as keeps their stresses within 10% of S_y
@@ -44,9 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -54,76 +22,31 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..config import Config, ConfigError
-from ..mushroom.geometry import margin_height
+from ..hand import TCP_OFFSET_M, tcp_of, top_down
 from ..mushroom.model import root_stress
 from ..scene import Scene
 from ..sim.bullet import Pose
-from ..sim.gripper import TCP_OFFSET_M, tcp_of, top_down
 from ..sim.mushroom import SimMushroom
 from ..sim.transforms import quat_from_rotvec, quat_mul, z_axis
 from ..sim.world import BedSim, SimState
-
-#: Per-step quantities recorded in every rollout, in this order (the last axis of ``Quantities``).
-QUANTITY_NAMES: tuple[str, ...] = (
-    "tcp_x", "tcp_y", "tcp_z", "cap_x", "cap_y", "cap_z", "grip_N", "von_mises_Pa", "attached",
-    "axial_Pa", "bending_Pa", "torsion_Pa", "tilt_deg", "apex_z",
-    "qx", "qy", "qz", "qw",  # the hand's orientation (for waypoints)
-    "neighbour_vm_Pa",       # the highest root stress of any other mushroom during the step
-    "neighbours_detached",   # how many other mushrooms' roots have failed
-    "grip_cmd_N",            # the squeeze the fingers are commanded to (their motors' force limit)
+from ..task import (  # noqa: F401  (the task's names, re-exported for the PyBullet engine's users)
+    GRASP_CLEARANCE_M,
+    QUANTITY_NAMES,
+    CostTerms,
+    FailureRecord,
+    Q,
+    RolloutTimes,
+    UprootEnv,
+    grasp_opening_m,
+    grip_command_N,
+    grip_height,
+    grip_point,
+    initial_plan,
+    picking_cost,
+    planning_scene,
+    resolve_workers,
+    start_grip_N,
 )
-Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
-
-
-GRASP_CLEARANCE_M = 0.01   # the hand opens this much wider than the cap before it closes
-
-
-def grasp_opening_m(spec) -> float:  # type: ignore[no-untyped-def]
-    """Hand opening before closing on ``spec``'s cap."""
-    return float(spec.cap_diameter) + GRASP_CLEARANCE_M
-
-
-def grip_command_N(grip: np.ndarray | float, cfg: Config) -> np.ndarray:
-    """Total squeeze (N) of the action's grip component (units of f_safe, bounded to max_grip_N)."""
-    return np.clip(grip, 0.0, cfg.mppi.max_grip_N / cfg.gripper.f_safe_N) * cfg.gripper.f_safe_N
-
-
-def start_grip_N(spec, cfg: Config) -> float:  # type: ignore[no-untyped-def]
-    """The squeeze the master starts closed with (``mppi.initial_grip_N``; 0 derives it).
-
-    Derived: the grip that holds the mushroom's weight with ``initial_grip_safety`` at the cap
-    friction ``initial_grip_friction`` (0.3), ``F0 = s m g / mu`` (total normal force of two
-    fingers whose friction carries the weight), at most f_safe; it is what a gripper closes with
-    before it knows how the root will give way. Any squeeze beyond it is the plan's choice.
-    It depends on the mushroom, never on the case: A (mu 1.0) and B (0.3) start alike. A fixed
-    2 N start (the earlier default) already let friction carry half of a 38 mm root's strength at
-    mu 0.3 before the planner could loosen it (the root fails 50-120 ms in), so the first steps,
-    not the plan, decided between pull and bend for small mushrooms.
-    """
-    m = cfg.mppi
-    if m.initial_grip_N > 0:
-        return float(m.initial_grip_N)
-    mass = spec.mass_properties(spec.material_config(cfg.mushroom)).mass_kg
-    hold = m.initial_grip_safety * mass * cfg.sim.gravity_m_s2 / m.initial_grip_friction
-    return float(min(hold, cfg.gripper.f_safe_N))
-
-
-def grip_height(spec) -> float:  # type: ignore[no-untyped-def]
-    """How far up the stem axis the fingers hold a cap: the middle of its margin band (m)."""
-    return spec.stem_height + margin_height(spec.cap_height) / 2.0
-
-
-def grip_point(spec) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Where the fingers hold a cap in its bed pose, world frame."""
-    return np.asarray(spec.position) + spec.axis * grip_height(spec)
-
-
-def planning_scene(scene: Scene, target_id: int, radius_m: float = 0.06) -> Scene:
-    """The target and the neighbours whose caps lie within ``radius_m`` of it (obstacles)."""
-    target = scene.by_id(target_id)
-    near = tuple(m for m in scene.mushrooms
-                 if m.id == target_id or np.linalg.norm(m.cap_base_centre - target.cap_base_centre) < radius_m)
-    return Scene(scene.bed, near)
 
 
 @dataclass
@@ -236,41 +159,35 @@ class UprootSim:
             self.discard(start)
         return out
 
-    def close(self) -> None:
-        self.sim.close()
-
-
-# ----------------------------------------------------------------------------- cost
-
-@dataclass(frozen=True)
-class CostTerms:
-    """The picking cost (eq. 4) split into its terms, each (..., T)."""
-
-    dist: np.ndarray
-    force: np.ndarray
-    stress: np.ndarray
-    neighbour: np.ndarray
+    # -- what the planner reads (the same names in every engine)
+    engine = "pybullet"
 
     @property
-    def total(self) -> np.ndarray:
-        return self.dist + self.force + self.stress + self.neighbour
+    def yield_stress_Pa(self) -> float:
+        return float(self.mushroom.material.yield_stress_Pa)
 
+    @property
+    def cap_friction(self) -> float:
+        return float(self.mushroom.material.cap_lateral_friction)
 
-def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: float) -> CostTerms:
-    """Eq. 4-7 on quantities ``q`` (..., T, Q), vectorised over any leading batch axes."""
-    c = cfg.cost
-    tcp, cap = q[..., 0:3], q[..., 3:6]
-    dist = c.w_dist * np.linalg.norm(tcp - cap, axis=-1) + c.w_goal * np.linalg.norm(goal - cap, axis=-1)
-    grip = q[..., Q["grip_N"]]
-    if c.force_measure == "contact_and_command":
-        grip = np.maximum(grip, q[..., Q["grip_cmd_N"]])
-    force = np.where(grip > cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
-    attached = q[..., Q["attached"]] > 0.5
-    stress = -c.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], yield_stress_Pa),
-                                    yield_stress_Pa)
-    neighbour = (c.w_neighbour * q[..., Q["neighbour_vm_Pa"]] / yield_stress_Pa
-                 + c.w_neighbour_detach * q[..., Q["neighbours_detached"]])
-    return CostTerms(dist, force, stress, neighbour)
+    @property
+    def attached(self) -> bool:
+        return bool(self.mushroom.attached)
+
+    @property
+    def failure(self) -> FailureRecord | None:
+        return self.sim.failures[self.index]
+
+    @property
+    def time_s(self) -> float:
+        return float(self.sim.time_s)
+
+    @property
+    def bed_apex_z(self) -> float:
+        return float(self.mushroom.spec.apex[2])
+
+    def close(self) -> None:
+        self.sim.close()
 
 
 # ----------------------------------------------------------------------------- workers
@@ -401,72 +318,4 @@ class WorkerPool:
             conn.close()
 
 
-# ----------------------------------------------------------------------------- the RolloutEnv
 
-@dataclass
-class RolloutTimes:
-    """Where the rollout time goes, summed over updates (s)."""
-
-    rollout_s: float = 0.0   # wall time inside the env, workers or in-process
-    stepping_s: float = 0.0  # the busiest worker's simulation time (or in-process simulation)
-    sync_s: float = 0.0      # workers replaying the master's executed steps
-    ipc_s: float = 0.0       # inter-process traffic and waiting
-    cost_s: float = 0.0      # cost evaluation
-    updates: int = 0
-
-
-@dataclass
-class UprootEnv:
-    """The ``RolloutEnv`` of the uprooting task over a master ``UprootSim``."""
-
-    master: UprootSim
-    pool: WorkerPool | None = None
-    times: RolloutTimes = field(default_factory=RolloutTimes)
-    last_quantities: np.ndarray | None = None
-    last_terms: CostTerms | None = None
-
-    @property
-    def action_dim(self) -> int:
-        return 7
-
-    @property
-    def action_low(self) -> np.ndarray:
-        m = self.master.cfg.mppi
-        return np.array([-m.max_linear_speed_m_s] * 3 + [-m.max_angular_speed_rad_s] * 3 + [0.0])
-
-    @property
-    def action_high(self) -> np.ndarray:
-        m, g = self.master.cfg.mppi, self.master.cfg.gripper
-        return np.array([m.max_linear_speed_m_s] * 3 + [m.max_angular_speed_rad_s] * 3 + [m.max_grip_N / g.f_safe_N])
-
-    def rollout(self, actions: np.ndarray) -> np.ndarray:
-        t0 = time.perf_counter()
-        if self.pool is None:
-            q = self.master.rollouts(np.asarray(actions))
-            self.times.stepping_s += time.perf_counter() - t0
-        else:
-            q, split = self.pool.run(np.asarray(actions))
-            self.times.stepping_s += split["worker_busy_s"]
-            self.times.sync_s += split["sync_s"]
-            self.times.ipc_s += split["ipc_s"]
-        t1 = time.perf_counter()
-        terms = picking_cost(q, self.master.goal, self.master.cfg, self.master.mushroom.material.yield_stress_Pa)
-        self.times.cost_s += time.perf_counter() - t1
-        self.times.rollout_s += time.perf_counter() - t0
-        self.times.updates += 1
-        self.last_quantities, self.last_terms = q, terms
-        return terms.total
-
-
-def resolve_workers(requested: int) -> int:
-    """0 means one worker per CPU core; 1 means roll out in the master's process."""
-    if requested < 0:
-        raise ConfigError(f"--workers = {requested}: must be >= 0")
-    return (os.cpu_count() or 1) if requested == 0 else requested
-
-
-def initial_plan(cfg: Config, grip_N: float) -> np.ndarray:
-    """The mean plan MPPI starts from: hold still, keep the start grip ``grip_N``."""
-    plan = np.zeros((cfg.mppi.horizon, 7))
-    plan[:, 6] = grip_N / cfg.gripper.f_safe_N
-    return plan

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import pybullet
@@ -17,21 +16,7 @@ import pybullet_utils.bullet_client as bc
 
 from .._native import quiet_native_output
 from ..config import SimConfig
-
-
-@dataclass(frozen=True)
-class Pose:
-    """A rigid transform: position (m) and quaternion [x, y, z, w] (PyBullet's order)."""
-
-    position: np.ndarray
-    orientation: np.ndarray
-
-    @staticmethod
-    def of(position: Sequence[float], orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0)) -> Pose:
-        return Pose(np.asarray(position, dtype=float), np.asarray(orientation, dtype=float))
-
-    def as_tuple(self) -> tuple[list[float], list[float]]:
-        return list(map(float, self.position)), list(map(float, self.orientation))
+from ..pose import Pose
 
 
 class World:

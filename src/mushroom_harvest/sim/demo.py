@@ -17,10 +17,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..config import load_config
+from ..hand import top_down
 from ..mushroom.geometry import margin_height
 from ..scene import Scene, load_scene, single_mushroom_scene
 from .bullet import Pose
-from .gripper import top_down
 from .render import OrbitCamera
 from .world import BedSim
 

@@ -13,32 +13,14 @@ the response read from the root joints, the slope fitted by least squares.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..config import Config
+from ..mushroom.loads import LoadResponse
 from ..scene import Bed, MushroomSpec, Scene
 from .mushroom import CAP_LINK, SimMushroom
 from .world import BedSim
-
-
-@dataclass(frozen=True)
-class LoadResponse:
-    """Load and response samples of one virtual experiment, one per physics step."""
-
-    load: np.ndarray        # N or N m
-    response: np.ndarray    # m or rad (deflection from the rest position)
-    von_mises_Pa: np.ndarray
-    detach_index: int | None  # physics step at which the root failed, if it did
-
-    def slope(self, fraction: float = 0.8) -> float:
-        """Least-squares stiffness over the first ``fraction`` of the attached part."""
-        end = len(self.load) if self.detach_index is None else self.detach_index
-        n = max(2, int(end * fraction))
-        x, y = self.response[:n], self.load[:n]
-        return float(np.polyfit(x, y, 1)[0])
 
 
 def _isolated(spec: MushroomSpec, cfg: Config) -> BedSim:
@@ -95,9 +77,10 @@ def ramp_load(spec: MushroomSpec, cfg: Config, mode: str, peak: float, duration_
         sim.close()
 
 
-def measure_stiffness(spec: MushroomSpec, cfg: Config) -> dict[str, float]:
+def measure_stiffness(spec: MushroomSpec, cfg: Config, ramp=None) -> dict[str, float]:  # type: ignore[no-untyped-def]
     """Simulated K_pull (N/m), K_bend (N m/rad) and K_rot (N m/rad) of ``spec`` under ``cfg``,
-    each from a ramp to half the failure load."""
+    each from a ramp to half the failure load (``ramp``: another engine's ``ramp_load``)."""
+    ramp = ramp_load if ramp is None else ramp
     from ..mushroom.model import RootSection, pull_failure_force_N, twist_failure_torque_Nm
 
     mat = spec.material_config(cfg.mushroom)
@@ -106,7 +89,7 @@ def measure_stiffness(spec: MushroomSpec, cfg: Config) -> dict[str, float]:
     bend = 0.5 * mat.yield_stress_Pa * sec.second_moment_m4 / sec.fibre_m
     twist = 0.5 * twist_failure_torque_Nm(spec.stem_diameter, mat)
     return {
-        "pull_N_m": ramp_load(spec, cfg, "axial", pull).slope(),
-        "bend_Nm_rad": ramp_load(spec, cfg, "bend", bend).slope(),
-        "rot_Nm_rad": ramp_load(spec, cfg, "twist", twist).slope(),
+        "pull_N_m": ramp(spec, cfg, "axial", pull).slope(),
+        "bend_Nm_rad": ramp(spec, cfg, "bend", bend).slope(),
+        "rot_Nm_rad": ramp(spec, cfg, "twist", twist).slope(),
     }

@@ -18,31 +18,15 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet
-from scipy.spatial.transform import Rotation
 
 from ..config import GripperConfig
+from ..hand import FINGER_JOINT_Z_M, HAND_HALF_EXTENTS, tcp_of
 from .bullet import Body, Pose, World
-from .transforms import z_axis
 
-TCP_OFFSET_M = 0.1034        # flange to the middle of the finger pads (Franka Panda)
-FINGER_JOINT_Z_M = 0.0584    # flange to the finger joints (Franka hand)
-HAND_HALF_EXTENTS = (0.02, 0.1, 0.025)  # hand body: 4 x 20 x 5 cm around its centre
 LEFT, RIGHT = 0, 1           # finger link indices
 FINGERS = (LEFT, RIGHT)
 HAND_RGBA = (0.85, 0.85, 0.88, 1.0)
 FINGER_RGBA = (0.25, 0.25, 0.28, 1.0)
-
-
-def top_down(position_tcp: np.ndarray, yaw_rad: float = 0.0) -> Pose:
-    """Flange pose for a vertical grasp with the TCP at ``position_tcp`` (fingers along world y
-    rotated by ``yaw_rad``)."""
-    rot = Rotation.from_euler("z", yaw_rad) * Rotation.from_euler("x", np.pi)
-    flange = np.asarray(position_tcp) - rot.apply([0.0, 0.0, TCP_OFFSET_M])
-    return Pose(flange, rot.as_quat())
-
-
-def tcp_of(flange: Pose) -> np.ndarray:
-    return flange.position + TCP_OFFSET_M * z_axis(flange.orientation)
 
 
 class Gripper:

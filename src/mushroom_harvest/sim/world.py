@@ -17,6 +17,7 @@ import pybullet
 from ..config import Config
 from ..mushroom.model import root_stress
 from ..scene import Scene
+from ..task import FailureRecord
 from .bullet import Body, Pose, World
 from .gripper import Gripper
 from .mushroom import CAP_LINK, SimMushroom
@@ -24,19 +25,6 @@ from .transforms import slerp
 
 CASING_RGBA = (0.36, 0.27, 0.2, 1.0)
 CASING_THICKNESS_M = 0.02
-
-
-@dataclass(frozen=True)
-class FailureRecord:
-    """The root's state at the physics step it failed (eq. 3)."""
-
-    time_s: float
-    axial_Pa: float      # N / A
-    bending_Pa: float    # |M_b| c / I
-    torsion_Pa: float    # sqrt(3) |T| c / J
-    von_mises_Pa: float
-    tilt_deg: float      # stem axis against its rest axis
-    apex_rise_m: float   # rise of the cap apex above its bed pose
 
 
 @dataclass

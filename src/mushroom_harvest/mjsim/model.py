@@ -1,0 +1,252 @@
+"""The uprooting scene as a MuJoCo model, generated from a ``Scene`` and a ``Config`` with ``MjSpec``.
+
+The same mechanics as the PyBullet engine (``sim/``), in MuJoCo's terms:
+
+Mushroom (paper Fig. 2, eq. 1)
+    A chain from a fixed base at the mushroom's bed pose, axes in its local frame (stem = +z):
+    ``slide x -> slide y -> slide z -> hinge x -> hinge y -> hinge z -> stem``. Slide z and the three
+    hinges are the root's prismatic and spherical modes, as in PyBullet; the stem body carries the
+    whole mushroom's mass and both shapes. Slides x and y are the casing's hold on the root: two
+    joint equalities keep them at 0 while the root is attached and are switched off through
+    ``mjData.eq_active`` when it fails (eq. 3); the six joints then leave the mushroom free.
+    (A 1 g root body welded to the world, as in PyBullet, rang against the pull spring and
+    grew unstable at a 1 ms step: the spring's mode on a 1 g body is ~950 rad/s.)
+    Each root joint's spring is a general actuator with an affine gain, ``force = ctrl K (rest - q)``:
+    with ``ctrl = 1`` it is eq. 1's spring about the weight-loaded rest position, with ``ctrl = 0``
+    it is off (after failure), so switching it is a control, not a change of the model, and a
+    rollout can do it. The joints' damping (``zeta 2 sqrt(K m)``, near critical) is passive damping,
+    which ``implicitfast`` integrates implicitly; it stays on after failure, where it damps only the
+    root joints of the free mushroom (PyBullet locks them instead).
+    The elastic wrench is ``K (q - rest)`` from the joint positions, as in PyBullet.
+
+Hand (the Franka hand's geometry, ``sim/gripper.py``)
+    A free body welded to a mocap body (``flange_target``): the planner moves the mocap body, the
+    weld pulls the hand after it, as PyBullet's flange constraint does. Two slide fingers, coupled
+    by a joint equality (the hand's rack), each driven by a motor with ``ctrl = -F / 2``: a force-
+    limited close whose squeeze on a held cap is the commanded total ``F``. A touch sensor on each
+    finger pad reads the normal force of the contacts on it.
+
+Contacts
+    Elliptic friction cones with ``impratio`` 10 (the default pyramidal cone let a gripped cap creep
+    centimetres under a slow pull; the elliptic cone holds it), Newton solver, no warm start (so a
+    rollout from a recorded state is an exact function of that state: ``rollout.py`` resumes
+    samples from recorded states after a root failure). MuJoCo combines two geoms' frictions by
+    their maximum where PyBullet multiplies them; the cap geoms therefore carry the *product*
+    ``finger_friction * cap_lateral_friction`` with a higher ``priority``, so a finger on a cap of
+    friction 0.3 grips with 0.3 in both engines. The cap's contact softness is a time constant
+    (``solref``, the same as the hard equalities': twice the coarser of the master's and the
+    rollouts' step), not PyBullet's c_k, c_d: given to MuJoCo directly (a negative ``solref``),
+    3000 N/m made the contact depend on the step, and 2 ms samples' root stress lagged the 1 ms
+    master's by 11% of S_y in a pull; with the time constant they agree within 1%.
+    noslip iterations and a higher ``impratio`` (100) were tried and changed neither the
+    slip tests nor that lag, at 10-30% more time per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..config import Config
+from ..mushroom.geometry import cap_points
+from ..mushroom.model import RootStiffness, root_stiffness
+from ..scene import MushroomSpec, Scene
+
+TCP_OFFSET_M = 0.1034        # flange to the middle of the finger pads (Franka Panda)
+FINGER_JOINT_Z_M = 0.0584    # flange to the finger joints (Franka hand)
+HAND_HALF_EXTENTS = (0.02, 0.1, 0.025)
+CASING_THICKNESS_M = 0.02
+LINK_MASS_KG = 1e-4          # the shapeless chain links
+LINK_INERTIA = 1e-7
+ROOT_MASS_KG = 1e-3
+ROOT_INERTIA = 1e-6
+FINGER_DAMPING_NS_M = 20.0   # slows the close to ~0.05-0.15 m/s (PyBullet's finger speed limit)
+IMPRATIO = 10.0
+#: weld data: anchor at the body's origin, relative pose taken from the start configuration
+#: (a zero quaternion), torque scale 1
+WELD_AT_START = [0.0] * 10 + [1.0, 0.0]
+
+
+def _wxyz(q_xyzw: np.ndarray | tuple[float, ...]) -> list[float]:
+    q = np.asarray(q_xyzw, dtype=float)
+    return [float(q[3]), float(q[0]), float(q[1]), float(q[2])]
+
+
+@dataclass(frozen=True)
+class MushroomIndex:
+    """Where one mushroom lives in the compiled model (indices into qpos, ctrl, eq_active, ...)."""
+
+    spec: MushroomSpec
+    base_qpos: int       # first of the 6 chain joints: slide x, y (held), slide z, hinge x, y, z (the root)
+    chain_qpos: int      # first of the 4 root joints (slide z, hinge x, y, z)
+    base_dof: int
+    spring_ctrl: int     # first of the 4 spring gates
+    hold_eq: int         # first of the 2 joint equalities that hold the base to the casing
+    stiffness: RootStiffness
+    kp: np.ndarray       # (4,) spring constants
+    rest: np.ndarray     # (4,) rest positions (weight-loaded equilibrium)
+
+
+@dataclass(frozen=True)
+class UprootModel:
+    """A compiled uprooting model and the indices the rollouts need."""
+
+    model: mujoco.MjModel
+    mushrooms: tuple[MushroomIndex, ...]
+    hand_qpos: int       # the hand's free joint (pos, quat wxyz)
+    finger_qpos: tuple[int, int]
+    finger_ctrl: tuple[int, int]
+    touch_sensor: tuple[int, int]  # sensordata addresses of the two finger touch sensors
+    n_eq: int
+    opening_m: float
+
+    def initial_data(self) -> mujoco.MjData:
+        """The model's start: every root attached with its springs on, the fingers open."""
+        d = mujoco.MjData(self.model)
+        for f in self.finger_qpos:
+            d.qpos[f] = self.opening_m / 2.0
+        for m in self.mushrooms:
+            d.ctrl[m.spring_ctrl:m.spring_ctrl + 4] = 1.0
+        mujoco.mj_forward(self.model, d)
+        return d
+
+
+def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solref: list[float]
+              ) -> tuple[RootStiffness, np.ndarray, np.ndarray]:
+    mat = m.material_config(cfg.mushroom)
+    k = root_stiffness(m.stem_diameter, mat)
+    props = m.mass_properties(mat)
+    zc = float(props.com_m[2])
+    inertia_bend = float(props.inertia_kg_m2[0]) + props.mass_kg * zc * zc
+    kp = np.array([k.pull_N_m, k.bend_Nm_rad, k.bend_Nm_rad, k.rot_Nm_rad])
+    eff = np.array([props.mass_kg, inertia_bend, inertia_bend, float(props.inertia_kg_m2[2])])
+    kd = mat.damping_ratio * 2.0 * np.sqrt(kp * eff)
+    g = cfg.sim.gravity_m_s2
+    g_local = Rotation.from_quat(m.orientation).inv().apply([0.0, 0.0, -g])
+    weight = props.mass_kg * g_local
+    torque = np.cross(props.com_m, weight)
+    chain = 3 * LINK_MASS_KG * g_local[2]  # the links above the prismatic joint
+    rest = np.array([-(weight[2] + chain) / k.pull_N_m, -torque[0] / k.bend_Nm_rad, -torque[1] / k.bend_Nm_rad, 0.0])
+
+    base = spec_mj.worldbody.add_body(name=f"root_{i}", pos=list(map(float, m.position)), quat=_wxyz(m.orientation))
+    parent = base
+    axes = ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1])
+    kinds = (mujoco.mjtJoint.mjJNT_SLIDE,) * 3 + (mujoco.mjtJoint.mjJNT_HINGE,) * 3
+    for j, (axis, kind) in enumerate(zip(axes, kinds, strict=True)):
+        last = j == 5
+        body = parent.add_body(name=f"stem_{i}" if last else f"link_{i}_{j}", pos=[0, 0, 0])
+        if last:
+            body.mass, body.ipos = props.mass_kg, [0.0, 0.0, zc]
+            body.inertia = list(map(float, props.inertia_kg_m2))
+        else:
+            body.mass, body.inertia = LINK_MASS_KG, [LINK_INERTIA] * 3
+        body.explicitinertial = True
+        damping = 0.0 if j < 2 else float(kd[j - 2])
+        body.add_joint(name=f"root_{i}_j{j}", type=kind, axis=axis, damping=damping)
+        parent = body
+    stem = parent
+    gap = min(cfg.sim.stem_contact_gap_m, 0.5 * m.stem_height)
+    stem_len = m.stem_height - gap
+    mu_cap = cfg.gripper.finger_friction * mat.cap_lateral_friction
+    contact = {"friction": [mu_cap, mat.cap_spinning_friction, 0.0], "priority": 1,
+               "solref": solref}
+    stem.add_geom(name=f"stem_{i}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                  size=[m.stem_diameter / 2.0, stem_len / 2.0, 0.0], pos=[0, 0, gap + stem_len / 2.0],
+                  rgba=[0.97, 0.95, 0.9, 1.0], mass=0.0, **contact)
+    pts = cap_points(m.cap_diameter, m.cap_height, z0=m.stem_height, rings=4, segments=16)
+    spec_mj.add_mesh(name=f"cap_{i}_mesh", uservert=pts.ravel().tolist())
+    stem.add_geom(name=f"cap_{i}_geom", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"cap_{i}_mesh",
+                  rgba=[0.93, 0.88, 0.78, 1.0], mass=0.0, **contact)
+    for j in range(4):
+        spec_mj.add_actuator(name=f"root_{i}_spring{j}", target=f"root_{i}_j{j + 2}",
+                             trntype=mujoco.mjtTrn.mjTRN_JOINT, gaintype=mujoco.mjtGain.mjGAIN_AFFINE,
+                             gainprm=[float(kp[j] * rest[j]), float(-kp[j]), 0.0] + [0.0] * 7,
+                             biastype=mujoco.mjtBias.mjBIAS_NONE, ctrllimited=True, ctrlrange=[0.0, 1.0])
+    for j in range(2):  # the casing holds the root's base: its sideways slides at 0 while attached
+        spec_mj.add_equality(name=f"root_{i}_hold{j}", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,
+                             name1=f"root_{i}_j{j}", data=[0.0] * 12, solref=solref)
+    return k, kp, rest
+
+
+def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, np.ndarray],
+                       opening_m: float, physics_dt_s: float, hold_timeconst_s: float | None = None) -> UprootModel:
+    """The MuJoCo model of ``scene`` with the hand at the flange pose ``hand_pose`` (position,
+    quaternion xyzw), its fingers ``opening_m`` apart, stepped at ``physics_dt_s``.
+
+    ``hold_timeconst_s`` is the time constant of the hard equalities (the hand's weld to its
+    target, the casing's hold on each root; default ``2 physics_dt_s``, MuJoCo's least): a master
+    and its coarser rollouts must share it, or the rollouts' hand lags its target more than the
+    master's (MuJoCo stiffens a constraint no further than its step allows)."""
+    tc = 2.0 * physics_dt_s if hold_timeconst_s is None else max(hold_timeconst_s, 2.0 * physics_dt_s)
+    solref = [tc, 1.0]
+    s = mujoco.MjSpec()
+    s.modelname = "uproot"
+    o = s.option
+    o.timestep = physics_dt_s
+    o.gravity = [0.0, 0.0, -cfg.sim.gravity_m_s2]
+    o.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    o.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    o.impratio = IMPRATIO
+    o.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    o.iterations = 50
+    o.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
+    bed = scene.bed
+    half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
+    s.worldbody.add_geom(name="casing", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
+                         pos=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0],
+                         friction=[cfg.sim.casing_friction, 0.001, 0.0], rgba=[0.36, 0.27, 0.2, 1.0])
+    stiff = [_mushroom(s, m, cfg, i, solref) for i, m in enumerate(scene.mushrooms)]
+
+    g = cfg.gripper
+    pos, quat = hand_pose
+    s.worldbody.add_body(name="flange_target", mocap=True, pos=list(map(float, pos)), quat=_wxyz(quat))
+    hand = s.worldbody.add_body(name="hand", pos=list(map(float, pos)), quat=_wxyz(quat))
+    hand.add_freejoint(name="hand_free")
+    hand_z = FINGER_JOINT_Z_M - HAND_HALF_EXTENTS[2]
+    hand.add_geom(name="hand_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(HAND_HALF_EXTENTS),
+                  pos=[0, 0, hand_z], mass=g.hand_mass_kg, friction=[g.finger_friction, 0.001, 0.0])
+    half_f = [g.finger_width_m / 2.0, g.finger_thickness_m / 2.0, g.finger_length_m / 2.0]
+    for side, name in ((1.0, "left"), (-1.0, "right")):
+        f = hand.add_body(name=f"finger_{name}", pos=[0, 0, FINGER_JOINT_Z_M])
+        f.add_joint(name=f"finger_{name}_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, side, 0],
+                    range=[0.0, g.max_opening_m / 2.0], limited=True, damping=FINGER_DAMPING_NS_M)
+        centre = [0.0, side * g.finger_thickness_m / 2.0, g.finger_length_m / 2.0]
+        f.add_geom(name=f"finger_{name}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=half_f, pos=centre,
+                   mass=g.finger_mass_kg, friction=[g.finger_friction, 0.001, 0.0], rgba=[0.25, 0.25, 0.28, 1])
+        # the pad's inner face (towards the other finger) and a little beyond
+        pad = [half_f[0] * 1.2, g.finger_thickness_m / 2.0 + 0.004, half_f[2] * 1.2]
+        f.add_site(name=f"pad_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=pad, pos=centre)
+        s.add_actuator(name=f"finger_{name}_motor", target=f"finger_{name}_slide", trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                       gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[1.0] + [0.0] * 9,
+                       biastype=mujoco.mjtBias.mjBIAS_NONE, ctrllimited=True,
+                       ctrlrange=[-g.finger_max_force_N, g.finger_max_force_N])
+        s.add_sensor(name=f"touch_{name}", type=mujoco.mjtSensor.mjSENS_TOUCH, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                     objname=f"pad_{name}")
+    s.add_equality(name="finger_coupling", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,
+                   name1="finger_left_slide", name2="finger_right_slide", data=[0.0, 1.0] + [0.0] * 10)
+    s.add_equality(name="hand_weld", type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
+                   name1="hand", name2="flange_target", solref=solref, data=WELD_AT_START)
+    # fingers do not collide with their own hand
+    for name in ("left", "right"):
+        s.add_exclude(bodyname1="hand", bodyname2=f"finger_{name}")
+    s.add_exclude(bodyname1="finger_left", bodyname2="finger_right")
+    model = s.compile()
+
+    index = []
+    for i, (m, (k, kp, rest)) in enumerate(zip(scene.mushrooms, stiff, strict=True)):
+        j0 = model.joint(f"root_{i}_j0")
+        spring = int(model.actuator(f"root_{i}_spring0").id)
+        hold = int(model.equality(f"root_{i}_hold0").id)
+        index.append(MushroomIndex(m, int(j0.qposadr[0]), int(j0.qposadr[0]) + 2, int(j0.dofadr[0]), spring, hold,
+                                   k, kp, rest))
+    return UprootModel(
+        model=model, mushrooms=tuple(index), hand_qpos=int(model.joint("hand_free").qposadr[0]),
+        finger_qpos=tuple(int(model.joint(f"finger_{n}_slide").qposadr[0]) for n in ("left", "right")),  # type: ignore[arg-type]
+        finger_ctrl=tuple(int(model.actuator(f"finger_{n}_motor").id) for n in ("left", "right")),  # type: ignore[arg-type]
+        touch_sensor=tuple(int(model.sensor_adr[model.sensor(f"touch_{n}").id]) for n in ("left", "right")),  # type: ignore[arg-type]
+        n_eq=int(model.neq), opening_m=float(opening_m))
+
+
