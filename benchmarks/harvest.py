@@ -6,6 +6,10 @@ benchmarks/results/harvest.json with both aggregates beside the anchors, and the
 (reports, per-bed summaries) under runs/benchmark_harvest/seedS/.
 
     .venv/bin/python benchmarks/harvest.py [--singles 20] [--clusters 4] [--samples 60] [--seed 0]
+        [--engine pybullet|mujoco] [--out benchmarks/results/harvest.json]
+
+``--engine`` picks the planner's engine; the real world is always PyBullet's Panda, and the beds
+depend on the seed alone, so two runs with the same seed and another engine are the same beds.
 """
 
 from __future__ import annotations
@@ -32,14 +36,18 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=None, help="MPPI samples (default: config, 60)")
     ap.add_argument("--horizon", type=int, default=None, help="MPPI horizon (default: config, 20)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--engine", choices=["pybullet", "mujoco"], default=None, help="planner engine (default: config)")
     ap.add_argument("--out", default="benchmarks/results/harvest.json")
     args = ap.parse_args()
-    cfg = Config()
+    cfg = Config() if args.engine is None else Config().replace(mppi={"engine": args.engine})
     if args.samples or args.horizon:
         cfg = cfg.replace(mppi={k: v for k, v in (("samples", args.samples), ("horizon", args.horizon)) if v})
-    runs = Path("runs") / "benchmark_harvest" / f"seed{args.seed}"   # per-bed run folders, reports (not committed)
+    # per-bed run folders and reports (not committed)
+    runs = Path("runs") / "benchmark_harvest" / cfg.mppi.engine / f"seed{args.seed}"
     t0 = time.perf_counter()
-    result = {"config": {"samples": cfg.mppi.samples, "horizon": cfg.mppi.horizon,
+    result = {"config": {"engine": cfg.mppi.engine, "samples": cfg.mppi.samples,
+                         "horizon": cfg.mppi.horizon,
+                         "after_detach": [cfg.mppi.samples_after_detach, cfg.mppi.horizon_after_detach],
                          "plan_yield_factor": cfg.harvest.plan_yield_factor, "detector": cfg.harvest.detector,
                          "spreads": {"stiffness": cfg.harvest.stiffness_spread, "yield": cfg.harvest.yield_spread,
                                      "friction": cfg.harvest.friction_spread}},

@@ -1,16 +1,24 @@
-"""Planning wall time and real-time factor of the MPPI uprooting planner (JSON out).
+"""Planning wall time and real-time factor of the MPPI uprooting planner, both engines side by side (JSON out).
 
-    .venv/bin/python benchmarks/planner.py [--workers 1 2] [--rollout-dt 0.001 0.002] [--samples 60]
+    .venv/bin/python benchmarks/planner.py [--engines pybullet mujoco] [--workers 1 2] [--seeds 0 1 2]
         [--out benchmarks/results/planner.json]
 
-Case B of the AB test (cap friction 0.3) at the paper's settings (60 samples, horizon 20) over
-the full 1.4 s (140 control steps, carrying on after detachment), once per worker count, with
-where the time goes: stepping (the busiest worker's simulation), state synchronisation (workers
-replaying the master's steps), cost evaluation, planner arithmetic, and inter-process traffic.
-The paper: 70 s for 1.4 s on a 14-core i5-13600K. The baseline for ratios is the 1-worker run
-of the same invocation: the first worker count at the master's physics step (1 ms rollouts, the
-exact model), so the coarser rollouts' gain and the workers' gain are both ratios measured in one
-run on this shared machine.
+Case B of the AB test (cap friction 0.3, the default 45 mm mushroom) at the paper's settings
+(60 samples x horizon 20 until the root fails; then ``mppi.samples_after_detach`` x
+``horizon_after_detach``, 30 x 10 by default; ``--paper-after-detach`` keeps 60 x 20 throughout),
+in two modes:
+
+- ``until_goal``: the plan as ``plan`` runs it, until the freed cap reaches the goal or 140
+  control steps;
+- ``full``: all 140 control steps (1.4 s simulated), carrying on after the goal.
+
+Each run reports wall time, real-time factor (simulated / wall) and where the time went per
+update: stepping (the engine's simulation: the busiest PyBullet worker, or MuJoCo's batched C
+rollout), failure handling (MuJoCo: resuming samples whose root failed), state sync (PyBullet:
+workers replaying the master; MuJoCo: building controls and reading quantities in NumPy), cost
+evaluation, planner arithmetic and inter-process traffic. Ratios are against the first run of
+the same invocation (PyBullet, 1 worker, the same seed), so they hold on a shared, noisy machine.
+The goal: real time, 1.4 s simulated in at most 1.4 s wall on 2 cores (at least 5 s).
 """
 
 from __future__ import annotations
@@ -28,35 +36,47 @@ from mushroom_harvest.scene import single_mushroom_scene
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--rollout-dt", type=float, nargs="+", default=[0.001, 0.002],
-                    help="rollout physics steps to compare (s); the master always steps at sim.physics_dt_s")
-    ap.add_argument("--samples", type=int, default=60)
-    ap.add_argument("--horizon", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--engines", nargs="+", default=["pybullet", "mujoco"], choices=["pybullet", "mujoco"])
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="PyBullet processes / MuJoCo threads")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--modes", nargs="+", default=["until_goal", "full"], choices=["until_goal", "full"])
+    ap.add_argument("--paper-after-detach", action="store_true", help="60 x 20 after the root failed too")
     ap.add_argument("--out", default="benchmarks/results/planner.json")
     args = ap.parse_args()
+    mppi = {"samples_after_detach": 0, "horizon_after_detach": 0} if args.paper_after_detach else {}
+    cfg = Config().replace(mushroom={"cap_lateral_friction": 0.3}, mppi=mppi)
     runs = []
-    for dt in args.rollout_dt:
-        cfg = Config().replace(mushroom={"cap_lateral_friction": 0.3},
-                               mppi={"samples": args.samples, "horizon": args.horizon, "rollout_physics_dt_s": dt})
+    for engine in args.engines:
         for w in args.workers:
-            r = plan_uprooting(single_mushroom_scene(), 0, cfg, seed=args.seed, workers=w, run_full=True)
-            row = {"workers": w, "rollout_physics_dt_s": dt, "planning_wall_s": r.planning_wall_s,
-                   "sim_time_s": r.sim_time_s, "real_time_factor": r.sim_time_s / r.planning_wall_s,
-                   "timing_s": r.timing, "motion": r.motion, "detached": r.detached,
-                   "stress_at_detach": r.stress_at_detach, "tilt_at_detach_deg": r.tilt_at_detach_deg}
-            runs.append(row)
-            print(f"rollouts at {dt * 1e3:g} ms, workers {w}: {r.planning_wall_s:.1f} s for {r.sim_time_s:.2f} s "
-                  f"simulated (real-time factor {row['real_time_factor']:.3f}), {r.motion}; split " +
-                  ", ".join(f"{k} {v:.1f}" for k, v in r.timing.items()), flush=True)
-    base = runs[0]["planning_wall_s"]
+            for mode in args.modes:
+                for seed in args.seeds:
+                    r = plan_uprooting(single_mushroom_scene(), 0, cfg, seed=seed, workers=w, engine=engine,
+                                       run_full=mode == "full")
+                    per_update = {k: v / max(r.updates, 1) * 1e3 for k, v in r.timing.items()}
+                    row = {"engine": engine, "workers": w, "mode": mode, "seed": seed,
+                           "planning_wall_s": r.planning_wall_s, "sim_time_s": r.sim_time_s,
+                           "real_time_factor": r.sim_time_s / r.planning_wall_s, "updates": r.updates,
+                           "reached_goal": r.reached_goal, "timing_s": r.timing, "per_update_ms": per_update,
+                           "motion": r.motion, "detach_time_s": r.detach_time_s,
+                           "tilt_at_detach_deg": r.tilt_at_detach_deg,
+                           "peak_grip_force_N": r.peak_grip_force_N}
+                    runs.append(row)
+                    print(f"{engine:8s} w={w} {mode:10s} seed {seed}: {r.planning_wall_s:6.2f} s for "
+                          f"{r.sim_time_s:.2f} s simulated (RTF {row['real_time_factor']:.2f}), {r.motion}, "
+                          f"goal {r.reached_goal}; per update (ms) "
+                          + ", ".join(f"{k} {v:.1f}" for k, v in per_update.items()), flush=True)
     for row in runs:
-        row["speedup_vs_first"] = base / row["planning_wall_s"]
+        base = next(b for b in runs if b["mode"] == row["mode"] and b["seed"] == row["seed"])
+        row["speedup_vs_first"] = base["planning_wall_s"] / row["planning_wall_s"]
+    c = Config()
     result = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-              "settings": {"samples": args.samples, "horizon": args.horizon, "steps": 140, "case": "B (mu 0.3)",
-                           "master_physics_dt_s": Config().sim.physics_dt_s},
-              "paper_reference_s": 70.0, "goal_s": 35.0, "runs": runs}
+              "settings": {"samples": c.mppi.samples, "horizon": c.mppi.horizon,
+                           "after_detach": None if args.paper_after_detach else
+                           [c.mppi.samples_after_detach, c.mppi.horizon_after_detach],
+                           "steps": 140, "case": "B (mu 0.3)", "master_physics_dt_s": c.sim.physics_dt_s,
+                           "rollout_physics_dt_s": {"pybullet": c.mppi.rollout_physics_dt_s,
+                                                    "mujoco": c.mujoco.rollout_physics_dt_s}},
+              "paper_reference_s": 70.0, "goal_s": 1.4, "must_reach_s": 5.0, "runs": runs}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

@@ -156,11 +156,13 @@ def test_workers_reproduce_in_process_rollouts_through_a_detachment() -> None:
                                            # a bend: 0.9 rad/s about the root, v = w x (TCP - root)
                                            (0.3, (0.032, 0.0, 0.005, 0.0, 0.9, 0.0))])
 def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...], engine: str) -> None:
-    """The samples step at mppi.rollout_physics_dt_s (2 ms), the master at 1 ms: the same actions
+    """The samples step at mppi.rollout_physics_dt_s (PyBullet: 2 ms; MuJoCo: mujoco.rollout_physics_dt_s,
+    5 ms), the master at 1 ms: the same actions
     must give the same maneuver (failure within one control step, stresses within 10% of S_y,
     the cap within 0.5 mm), and a rollout must leave the master's own stepping untouched."""
     cfg = Config().replace(mushroom={"cap_lateral_friction": mu})
     assert cfg.mppi.rollout_physics_dt_s == 2 * cfg.sim.physics_dt_s
+    assert cfg.mujoco.rollout_physics_dt_s == 5 * cfg.sim.physics_dt_s
     action = np.r_[twist, 2.4 / cfg.gripper.f_safe_N]
     actions = np.tile(action, (1, 30, 1))
     from mushroom_harvest.planning.planner import make_master

@@ -203,6 +203,10 @@ class MppiConfig:
              "the same start for every case", 0.0, 10.0)
     max_grip_N: float = _field(6.0, "upper bound of the planner's grip command: head-room above f_safe (N)",
                                0.0, 100.0)
+    samples_after_detach: int = _field(
+        30, "samples K once the master's root has failed (0: samples); the search that decides pull or bend keeps "
+            "the paper's K, lifting the freed cap to the goal needs fewer", -1, 100000)
+    horizon_after_detach: int = _field(10, "horizon T once the master's root has failed (0: horizon)", -1, 10000)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
     workers: int = _field(0, "rollout worker processes (PyBullet) or threads (MuJoCo); 0 = one per CPU core", -1, 256)
     engine: str = _field("pybullet", "physics engine of the planner's master and rollouts (the real world of the "
@@ -210,6 +214,16 @@ class MppiConfig:
     rollout_physics_dt_s: float = _field(
         0.002, "physics time step of the sampling rollouts (s); the master (the plan) always steps at "
                "sim.physics_dt_s. 0 = the master's step", 0.0, 0.1, lo_open=False)
+
+
+@dataclass(frozen=True)
+class MujocoConfig:
+    """Settings of the MuJoCo engine of the planner (``--engine mujoco``; ``mjsim/``)."""
+
+    rollout_physics_dt_s: float = _field(
+        0.005, "physics step of MuJoCo's sampling rollouts (s); the master steps at sim.physics_dt_s. 0 = "
+               "mppi.rollout_physics_dt_s. 5 ms passes the same fidelity test against the 1 ms master as PyBullet's "
+               "2 ms (stresses within 10% of S_y, the cap within 0.5 mm); 10 ms does not", 0.0, 0.1, lo_open=False)
 
 
 @dataclass(frozen=True)
@@ -261,7 +275,8 @@ class HarvestConfig:
 
 
 _SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,
-                              "cost": CostConfig, "mppi": MppiConfig, "harvest": HarvestConfig}
+                              "cost": CostConfig, "mppi": MppiConfig, "mujoco": MujocoConfig,
+                              "harvest": HarvestConfig}
 
 
 @dataclass(frozen=True)
@@ -273,6 +288,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     mppi: MppiConfig = field(default_factory=MppiConfig)
+    mujoco: MujocoConfig = field(default_factory=MujocoConfig)
     harvest: HarvestConfig = field(default_factory=HarvestConfig)
 
     @classmethod
@@ -283,16 +299,9 @@ class Config:
         if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
             raise ConfigError(f"{where}: sim.control_dt_s = {cfg.sim.control_dt_s}: must be a whole multiple of "
                               f"sim.physics_dt_s = {cfg.sim.physics_dt_s}")
-        roll = cfg.mppi.rollout_physics_dt_s
-        if roll > 0.0:
-            ratio = cfg.sim.control_dt_s / roll
-            if roll < cfg.sim.physics_dt_s - 1e-12:
-                raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must be at least "
-                                  f"sim.physics_dt_s = {cfg.sim.physics_dt_s} (a coarser master step needs "
-                                  f"this set too, or 0 for the master's step)")
-            if abs(ratio - round(ratio)) > 1e-6:
-                raise ConfigError(f"{where}: mppi.rollout_physics_dt_s = {roll}: must divide "
-                                  f"sim.control_dt_s = {cfg.sim.control_dt_s}")
+        for key, roll in (("mppi.rollout_physics_dt_s", cfg.mppi.rollout_physics_dt_s),
+                          ("mujoco.rollout_physics_dt_s", cfg.mujoco.rollout_physics_dt_s)):
+            _check_rollout_step(cfg, key, roll, where)
         return cfg
 
     def to_dict(self) -> dict[str, Any]:
@@ -301,6 +310,18 @@ class Config:
     def replace(self, **sections: dict[str, Any]) -> Config:
         """A copy with some fields changed, validated: ``cfg.replace(mushroom={"cap_lateral_friction": 1})``."""
         return Config.from_dict(replaced_sections(self, _SECTIONS, sections, "config"))
+
+
+def _check_rollout_step(cfg: Config, key: str, roll: float, where: str) -> None:
+    """A rollout physics step (0: the default) must be no finer than the master's and divide the control period."""
+    if roll <= 0.0:
+        return
+    if roll < cfg.sim.physics_dt_s - 1e-12:
+        raise ConfigError(f"{where}: {key} = {roll}: must be at least sim.physics_dt_s = {cfg.sim.physics_dt_s} "
+                          f"(a coarser master step needs this set too, or 0 for the master's step)")
+    ratio = cfg.sim.control_dt_s / roll
+    if abs(ratio - round(ratio)) > 1e-6:
+        raise ConfigError(f"{where}: {key} = {roll}: must divide sim.control_dt_s = {cfg.sim.control_dt_s}")
 
 
 def build_sections(sections: dict[str, type], data: Any, where: str) -> dict[str, Any]:

@@ -11,12 +11,14 @@ Mushroom (paper Fig. 2, eq. 1)
     ``mjData.eq_active`` when it fails (eq. 3); the six joints then leave the mushroom free.
     (A 1 g root body welded to the world, as in PyBullet, rang against the pull spring and
     grew unstable at a 1 ms step: the spring's mode on a 1 g body is ~950 rad/s.)
-    Each root joint's spring is a general actuator with an affine gain, ``force = ctrl K (rest - q)``:
-    with ``ctrl = 1`` it is eq. 1's spring about the weight-loaded rest position, with ``ctrl = 0``
-    it is off (after failure), so switching it is a control, not a change of the model, and a
-    rollout can do it. The joints' damping (``zeta 2 sqrt(K m)``, near critical) is passive damping,
-    which ``implicitfast`` integrates implicitly; it stays on after failure, where it damps only the
-    root joints of the free mushroom (PyBullet locks them instead).
+    Each root joint's spring and damper is a general actuator with an affine gain,
+    ``force = ctrl (K (rest - q) - C q_dot)``: with ``ctrl = 1`` it is eq. 1's spring about the
+    weight-loaded rest position with damping ``C = zeta 2 sqrt(K m)`` (near critical), with
+    ``ctrl = 0`` it is off (after failure), so switching it is a control, not a change of the model,
+    and a rollout can do it. ``implicitfast`` integrates the damping implicitly (it takes the
+    actuators' velocity derivatives). The damping must go off with the spring: the joints hang from
+    the casing's frame, and a damper left on them held a freed cap back like a 10 N s/m dashpot
+    to the world (at mu 0.3 it slid 36 mm out of a 2 N grip in a 0.6 s lift).
     The elastic wrench is ``K (q - rest)`` from the joint positions, as in PyBullet.
 
 Hand (the Franka hand's geometry, ``sim/gripper.py``)
@@ -144,8 +146,7 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
         else:
             body.mass, body.inertia = LINK_MASS_KG, [LINK_INERTIA] * 3
         body.explicitinertial = True
-        damping = 0.0 if j < 2 else float(kd[j - 2])
-        body.add_joint(name=f"root_{i}_j{j}", type=kind, axis=axis, damping=damping)
+        body.add_joint(name=f"root_{i}_j{j}", type=kind, axis=axis)
         parent = body
     stem = parent
     gap = min(cfg.sim.stem_contact_gap_m, 0.5 * m.stem_height)
@@ -163,7 +164,7 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
     for j in range(4):
         spec_mj.add_actuator(name=f"root_{i}_spring{j}", target=f"root_{i}_j{j + 2}",
                              trntype=mujoco.mjtTrn.mjTRN_JOINT, gaintype=mujoco.mjtGain.mjGAIN_AFFINE,
-                             gainprm=[float(kp[j] * rest[j]), float(-kp[j]), 0.0] + [0.0] * 7,
+                             gainprm=[float(kp[j] * rest[j]), float(-kp[j]), float(-kd[j])] + [0.0] * 7,
                              biastype=mujoco.mjtBias.mjBIAS_NONE, ctrllimited=True, ctrlrange=[0.0, 1.0])
     for j in range(2):  # the casing holds the root's base: its sideways slides at 0 while attached
         spec_mj.add_equality(name=f"root_{i}_hold{j}", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,

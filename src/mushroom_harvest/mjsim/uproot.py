@@ -62,6 +62,29 @@ _QPOS = 1  # the state vector starts with the time, then qpos
 _EZ = np.array([0.0, 0.0, 1.0])
 
 
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions [x, y, z, w], batched over leading axes."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
+    """Quaternions [x, y, z, w] of rotation vectors (..., 3) (sin(a/2)/a by its series near 0)."""
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    small = angle < 1e-6
+    scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
+    return np.concatenate([v * scale, np.cos(half)], axis=-1)
+
+
+def _z_axis(q: np.ndarray) -> np.ndarray:
+    """The rotated z axis of quaternions [x, y, z, w] (..., 4)."""
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
+
+
 @dataclass
 class MjState:
     """A saved master: MuJoCo's physics state plus the commands and flags the task keeps."""
@@ -111,7 +134,7 @@ class MjUprootSim:
         grasp = top_down(grip_point(spec) + np.array([0.0, 0.0, 1.0 if park_hand else 0.0]), yaw)
         hand = (grasp.position, grasp.orientation)
         opening = grasp_opening_m(spec)
-        roll_dt = cfg.mppi.rollout_physics_dt_s or cfg.sim.physics_dt_s
+        roll_dt = cfg.mujoco.rollout_physics_dt_s or cfg.mppi.rollout_physics_dt_s or cfg.sim.physics_dt_s
         tc = 2.0 * max(roll_dt, cfg.sim.physics_dt_s)  # one constraint stiffness for master and samples
         self.master_model = build_uproot_model(scene, cfg, hand, opening, cfg.sim.physics_dt_s, tc)
         self.rollout_model = (self.master_model if roll_dt == cfg.sim.physics_dt_s
@@ -190,27 +213,31 @@ class MjUprootSim:
         last step (for the master)."""
         k, horizon, _ = actions.shape
         dt = self.cfg.sim.control_dt_s
-        twist = np.broadcast_to(self.twist, (k, 6)).copy()
-        pos = np.broadcast_to(self.target_pos, (k, 3)).copy()
-        rot = Rotation.from_quat(np.broadcast_to(self.target_quat, (k, 4)))
-        out_pos = np.empty((k, horizon * n_sub, 3))
-        out_quat = np.empty((k, horizon * n_sub, 4))
-        s = np.arange(1, n_sub + 1) / n_sub
+        twists = np.empty((k, horizon, 6))
+        twist = np.broadcast_to(self.twist, (k, 6))
+        for t in range(horizon):  # the acceleration bound makes the twist a recursion in time
+            twist = twist + np.clip(np.clip(actions[:, t, :6], -self._vmax, self._vmax) - twist, -self._dv, self._dv)
+            twists[:, t] = twist
+        steps = twists[..., 3:] * dt                                           # rotation vectors per step
+        turn = _quat_from_rotvec(steps)                                        # (K, T, 4)
+        quats = np.empty((k, horizon + 1, 4))
+        quats[:, 0] = self.target_quat
         for t in range(horizon):
-            want = np.clip(actions[:, t, :6], -self._vmax, self._vmax)
-            twist += np.clip(want - twist, -self._dv, self._dv)
-            tcp = pos + TCP_OFFSET_M * rot.apply(_EZ) + twist[:, :3] * dt
-            step = twist[:, 3:] * dt
-            new_rot = Rotation.from_rotvec(step) * rot
-            new_pos = tcp - TCP_OFFSET_M * new_rot.apply(_EZ)
-            out_pos[:, t * n_sub:(t + 1) * n_sub] = pos[:, None] + s[None, :, None] * (new_pos - pos)[:, None]
-            # slerp from rot to new_rot = exp(s * step) rot, the same rotation about a fixed axis
-            sub = Rotation.from_rotvec((step[:, None, :] * s[None, :, None]).reshape(-1, 3))
-            q = (sub * Rotation.from_quat(np.repeat(rot.as_quat(), n_sub, axis=0))).as_quat()
-            out_quat[:, t * n_sub:(t + 1) * n_sub] = q.reshape(k, n_sub, 4)[..., [3, 0, 1, 2]]
-            pos, rot = new_pos, new_rot
+            quats[:, t + 1] = _quat_mul(turn[:, t], quats[:, t])
+        z = _z_axis(quats)
+        # the TCP moves by v dt while the hand turns about it: the flange by v dt + TCP (z_t - z_(t+1))
+        moves = twists[..., :3] * dt + TCP_OFFSET_M * (z[:, :-1] - z[:, 1:])
+        poses = np.concatenate([np.broadcast_to(self.target_pos, (k, 1, 3)),
+                                self.target_pos + np.cumsum(moves, axis=1)], axis=1)   # (K, T + 1, 3)
+        s = np.arange(1, n_sub + 1) / n_sub
+        out_pos = (poses[:, :-1, None] + s[None, None, :, None] * (poses[:, 1:] - poses[:, :-1])[:, :, None])
+        # slerp from q_t to q_(t+1) = exp(step) q_t: exp(s step) q_t, a rotation about a fixed axis
+        sub = _quat_mul(_quat_from_rotvec(steps[:, :, None, :] * s[None, None, :, None]), quats[:, :-1, None, :])
+        out_pos = out_pos.reshape(k, horizon * n_sub, 3)
+        out_quat = sub[..., [3, 0, 1, 2]].reshape(k, horizon * n_sub, 4)
+        twist, pos, quat = twists[:, -1], poses[:, -1], quats[:, -1]
         grip = grip_command_N(actions[:, :, 6], self.cfg)
-        return out_pos, out_quat, grip, twist, pos, rot.as_quat()
+        return out_pos, out_quat, grip, twist, pos, quat
 
     def _controls(self, um: UprootModel, grip: np.ndarray, flange_pos: np.ndarray, flange_quat: np.ndarray,
                   n_sub: int) -> np.ndarray:
@@ -318,8 +345,7 @@ class MjUprootSim:
         hand_pos = st[..., self._hand:self._hand + 3]
         hand_wxyz = st[..., self._hand + 3:self._hand + 7]
         hand_xyzw = hand_wxyz[..., [1, 2, 3, 0]]
-        rot = Rotation.from_quat(hand_xyzw.reshape(-1, 4))
-        out[..., 0:3] = hand_pos + TCP_OFFSET_M * rot.apply(_EZ).reshape(k, horizon, 3)
+        out[..., 0:3] = hand_pos + TCP_OFFSET_M * _z_axis(hand_xyzw)
         i = self.index
         b = st[..., self._base[i]]                                             # x y z a b c
         ca, sa, cb, sb = np.cos(b[..., 3]), np.sin(b[..., 3]), np.cos(b[..., 4]), np.sin(b[..., 4])
@@ -372,7 +398,7 @@ class MjUprootSim:
     # -- the RolloutEnv side
     def rollouts(self, actions: np.ndarray) -> np.ndarray:
         """Quantities (K, T, Q) of each action sequence (K, T, 7) from the master's state, stepped
-        at ``mppi.rollout_physics_dt_s`` in ``threads`` threads; the master is left as it was."""
+        at ``mujoco.rollout_physics_dt_s`` in ``threads`` threads; the master is left as it was."""
         q, _, _ = self._run(self.rollout_model, self._roll_datas, actions)
         return q
 

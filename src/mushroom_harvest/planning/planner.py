@@ -29,7 +29,7 @@ from ..task import (
     planning_scene,
     resolve_workers,
 )
-from .mppi import MPPI, MppiSettings
+from .mppi import MPPI, MppiSettings, shift_plan
 from .waypoints import Waypoint, extract_waypoints
 
 #: The physics engines the planner can plan in (``--engine``).
@@ -136,6 +136,26 @@ def make_master(engine: str, scene: Scene, target_id: int, cfg: Config, workers:
     raise ConfigError(f"--engine = {engine!r}: must be one of {', '.join(ENGINES)}")
 
 
+def after_detach(mppi: MPPI, cfg: Config, seed: int, executed: np.ndarray) -> MPPI:
+    """The planner once the root has failed: ``mppi.samples_after_detach`` samples over
+    ``mppi.horizon_after_detach`` steps (0: unchanged), warm-started from the current plan.
+
+    Before the failure the search decides *how* the root gives way (pull or bend) and needs the
+    paper's 60 x 20; after it, the task is to lift a held cap to the goal, which a smaller search
+    does as well (README, "Real-time planning") at a fraction of the rollouts."""
+    m = cfg.mppi
+    samples, horizon = m.samples_after_detach or m.samples, m.horizon_after_detach or m.horizon
+    if (samples, horizon) == (mppi.settings.samples, mppi.settings.horizon):
+        return mppi
+    plan = shift_plan(mppi.plan)
+    if horizon > len(plan):
+        plan = np.vstack([plan, np.repeat(plan[-1:], horizon - len(plan), axis=0)])
+    settings = MppiSettings.from_config(m, samples=samples, horizon=horizon)
+    new = MPPI(settings, seed=seed + 1, initial_plan=plan[:horizon])
+    new.previous_action = np.asarray(executed, dtype=float).copy()
+    return new
+
+
 def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
           progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float,
           stop_after_detach_s: float | None = None) -> PlanResult:
@@ -151,6 +171,7 @@ def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, seed: int, nwork
         pool = WorkerPool(sub, target_id, cfg, nworkers)
     env = UprootEnv(master, pool)
     mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=seed, initial_plan=initial_plan(cfg, master.start_grip_N))
+    narrowed = False
     log = PlanLog()
     log.t_s.append(0.0)
     log.quantities.append(master.quantities())
@@ -170,6 +191,8 @@ def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, seed: int, nwork
             result = mppi.update(env)
             planner_s += result.stats.arithmetic_s + result.stats.sample_s
             q = master.apply(result.action)
+            if q[Q["attached"]] < 0.5 and not narrowed:
+                mppi, narrowed = after_detach(mppi, cfg, seed, result.action), True
             if pool is not None:
                 pool.record(result.action, q)
             log.t_s.append(master.time_s - t_start)
