@@ -9,10 +9,11 @@ demo: setup
 	.venv/bin/mushroom-harvest demo --out runs/demo
 
 test: setup
+	.venv/bin/ruff check src tests benchmarks scripts
 	.venv/bin/python -m pytest -q
 
 lint: setup
-	.venv/bin/ruff check src tests benchmarks
+	.venv/bin/ruff check src tests benchmarks scripts
 
 bench: setup
 	.venv/bin/python benchmarks/sim_step.py

@@ -70,12 +70,14 @@ def main() -> None:
             cfg = base.replace(**changes) if changes else base
             for seed in args.seeds if name != "K=1" else args.seeds[:1]:   # K=1 has no noise: one seed is all
                 r = plan_uprooting(single_mushroom_scene(), 0, cfg, seed=seed, workers=args.workers, engine=engine)
-                row = {"engine": engine, "variant": name, "seed": seed, "detached": r.detached, "motion": r.motion,
+                row = {"engine": engine, "variant": name, "seed": seed, "detached": r.detached,
+                       "detach_time_s": r.detach_time_s, "motion": r.motion,
                        "tilt_at_detach_deg": r.tilt_at_detach_deg, "peak_grip_force_N": r.peak_grip_force_N,
                        "reached_goal": r.reached_goal, "stress_at_detach": r.stress_at_detach,
                        "planning_wall_s": r.planning_wall_s}
                 rows.append(row)
-                print(f"{engine:8s} {name:12s} seed {seed}: {r.motion or 'not detached'}, tilt "
+                print(f"{engine:8s} {name:12s} seed {seed}: {r.motion or 'not detached'} at "
+                      f"{r.detach_time_s or 0:.3f} s, tilt "
                       f"{r.tilt_at_detach_deg or 0:.1f} deg, peak grip {r.peak_grip_force_N:.2f} N, "
                       f"goal {r.reached_goal}", flush=True)
         row = {"engine": engine, "variant": "scripted_pull", "seed": None, **scripted_pull(engine, base)}

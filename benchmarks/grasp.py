@@ -29,6 +29,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +40,9 @@ from mushroom_harvest.grasping import make_detector, select_target
 from mushroom_harvest.grasping.trial import OUTCOMES, GraspTrialSim
 from mushroom_harvest.grasping.vgn import SHIPPED_CHECKPOINT, VgnDetector, VgnSettings, predict
 from mushroom_harvest.perception.commands import scan_scene
+from mushroom_harvest.perception.estimate import Detection
 from mushroom_harvest.perception.metrics import in_clusters
-from mushroom_harvest.scene import generate_bed
+from mushroom_harvest.scene import Scene, generate_bed
 
 MATCH_M = 0.015
 
@@ -55,7 +57,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
     return [round(float(centre - half), 4), round(float(centre + half), 4)]
 
 
-def match(scene, detections) -> dict[int, int]:  # type: ignore[no-untyped-def]
+def match(scene: Scene, detections: Sequence[Detection]) -> dict[int, int]:
     """Ground-truth mushroom id -> index of the detection whose apex is nearest (within 15 mm)."""
     out = {}
     for m in scene.mushrooms:

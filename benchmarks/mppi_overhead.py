@@ -11,7 +11,7 @@ Reported per update, median and 95th percentile in microseconds: ``total`` (the 
 ``planner`` (``total`` minus ``rollout``, the time inside ``env.rollout``), split into ``sample`` (drawing the
 noise) and ``arithmetic`` (shift, scale, clip, discount, weights, temperature, mean). Also the
 one-off construction time (Halton points and the spline basis). Compare ``planner`` with the
-rollout time of a real environment (DESIGN.md section 6: ~0.4-0.75 s per update in PyBullet).
+rollout time of a real environment (~0.4-0.75 s per update in PyBullet, benchmarks/results/planner.json).
 """
 
 from __future__ import annotations

@@ -21,11 +21,12 @@ import os
 import platform
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
-def _rollout_loop(steps: int, barrier) -> float:  # type: ignore[no-untyped-def]
+def _rollout_loop(steps: int, barrier: Any) -> float:
     """Control steps per second of ``UprootSim.apply`` (the rollout workers' inner loop)."""
     from mushroom_harvest.config import Config
     from mushroom_harvest.planning.uproot import UprootSim
@@ -49,7 +50,7 @@ def _rollout_loop(steps: int, barrier) -> float:  # type: ignore[no-untyped-def]
     return rate
 
 
-def _python_loop(steps: int, barrier) -> float:  # type: ignore[no-untyped-def]
+def _python_loop(steps: int, barrier: Any) -> float:
     """Iterations per second of a fixed pure-Python loop (no engine, no NumPy)."""
     barrier.wait()
     t0 = time.perf_counter()
@@ -59,7 +60,7 @@ def _python_loop(steps: int, barrier) -> float:  # type: ignore[no-untyped-def]
     return steps / (time.perf_counter() - t0)
 
 
-def _child(name: str, steps: int, barrier, queue) -> None:  # type: ignore[no-untyped-def]
+def _child(name: str, steps: int, barrier: Any, queue: Any) -> None:
     queue.put({"rollout": _rollout_loop, "python": _python_loop}[name](steps, barrier))
 
 

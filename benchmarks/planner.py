@@ -27,11 +27,40 @@ import argparse
 import json
 import os
 import platform
+import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from mushroom_harvest.config import Config
-from mushroom_harvest.planning.planner import plan_uprooting
+from mushroom_harvest.planning.planner import make_master, plan_uprooting
 from mushroom_harvest.scene import single_mushroom_scene
+
+
+def step_cost_us(engine: str, cfg: Config, samples: int = 12, horizon: int = 20, repeats: int = 3) -> dict[str, float]:
+    """Wall time per physics step of the rollouts (one thread or process), the fingers on the cap
+    and the hand still, so that the root does not fail: the engine's own cost with the contacts
+    the plan pays for, and the Python around it."""
+    u = make_master(engine, single_mushroom_scene(), 0, cfg, 1)
+    try:
+        u.close_on_cap()
+        actions = np.zeros((samples, horizon, 7))
+        actions[..., 6] = u.start_grip_N / cfg.gripper.f_safe_N
+        u.rollouts(actions)
+        best = min(_timed(u.rollouts, actions) for _ in range(repeats))
+        dt = cfg.mujoco.rollout_physics_dt_s if engine == "mujoco" else cfg.mppi.rollout_physics_dt_s
+        steps = samples * horizon * round(cfg.sim.control_dt_s / dt)
+        return {"rollout_physics_dt_s": dt, "us_per_physics_step": best / steps * 1e6,
+                "us_per_control_step": best / (samples * horizon) * 1e6}
+    finally:
+        u.close()
+
+
+def _timed(fn: Callable[..., object], *args: object) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -45,6 +74,10 @@ def main() -> None:
     args = ap.parse_args()
     mppi = {"samples_after_detach": 0, "horizon_after_detach": 0} if args.paper_after_detach else {}
     cfg = Config().replace(mushroom={"cap_lateral_friction": 0.3}, mppi=mppi)
+    steps = {e: step_cost_us(e, cfg) for e in args.engines}
+    for e, v in steps.items():
+        print(f"{e}: {v['us_per_physics_step']:.1f} us per {v['rollout_physics_dt_s'] * 1e3:g} ms physics step, "
+              f"{v['us_per_control_step']:.0f} us per control step (one thread)", flush=True)
     runs = []
     for engine in args.engines:
         for w in args.workers:
@@ -76,7 +109,8 @@ def main() -> None:
                            "steps": 140, "case": "B (mu 0.3)", "master_physics_dt_s": c.sim.physics_dt_s,
                            "rollout_physics_dt_s": {"pybullet": c.mppi.rollout_physics_dt_s,
                                                     "mujoco": c.mujoco.rollout_physics_dt_s}},
-              "paper_reference_s": 70.0, "goal_s": 1.4, "must_reach_s": 5.0, "runs": runs}
+              "paper_reference_s": 70.0, "goal_s": 1.4, "must_reach_s": 5.0, "rollout_step_cost": steps,
+              "runs": runs}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

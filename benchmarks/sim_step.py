@@ -19,6 +19,7 @@ import os
 import platform
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -26,11 +27,11 @@ import numpy as np
 from mushroom_harvest.config import Config
 from mushroom_harvest.hand import top_down
 from mushroom_harvest.mushroom.geometry import margin_height
-from mushroom_harvest.scene import generate_bed, single_mushroom_scene
+from mushroom_harvest.scene import Scene, generate_bed, single_mushroom_scene
 from mushroom_harvest.sim.world import BedSim
 
 
-def _time(fn, n: int) -> float:  # type: ignore[no-untyped-def]
+def _time(fn: Callable[[], object], n: int) -> float:
     """Median over 5 batches of the per-call time in microseconds."""
     per = []
     for _ in range(5):
@@ -41,19 +42,19 @@ def _time(fn, n: int) -> float:  # type: ignore[no-untyped-def]
     return float(np.median(per))
 
 
-def _gripped(scene) -> tuple[BedSim, int]:  # type: ignore[no-untyped-def]
+def _gripped(scene: Scene) -> tuple[BedSim, int]:
     sim = BedSim(scene, Config())
     spec = min(sim.mushrooms, key=lambda m: np.linalg.norm(m.spec.position[:2])).spec
-    sim.add_gripper(top_down(spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2),
+    gripper = sim.add_gripper(top_down(spec.cap_base_centre + spec.axis * margin_height(spec.cap_height) / 2),
                     opening_m=spec.cap_diameter + 0.01)
-    sim.gripper.close(2.0)  # type: ignore[union-attr]
+    gripper.close(2.0)
     sim.settle(0.5)
     if sim.grip_forces(spec.id).sum() < 1.5:
         raise RuntimeError("the gripper did not close on the cap")
     return sim, spec.id
 
 
-def measure(scene, label: str) -> dict[str, float]:  # type: ignore[no-untyped-def]
+def measure(scene: Scene, label: str) -> dict[str, float]:
     sim, target = _gripped(scene)
     out: dict[str, float] = {"mushrooms": len(scene.mushrooms)}
     out["engine_step_us"] = _time(sim.world.p.stepSimulation, 2000)

@@ -2,7 +2,7 @@
 
 Three trials per motion from ``mushroom_harvest.sysid.synthetic`` with fixed seeds, on random
 harvest-size specimens (stems 12-18 mm, roots 8-12 mm, bending levers 30-40 mm), around the
-measured values of DESIGN.md section 3 (E 0.5 MPa, nu 0.3, anisotropy 0.2, S_y 8 kPa) with 5 %
+measured values (README, "Parameters and why": E 0.5 MPa, nu 0.3, anisotropy 0.2, S_y 8 kPa) with 5 %
 biological variation between specimens, sensor noise 1 % and drift 0.5 % of each channel's peak,
 sampled at 500 Hz. Every file's header says it is synthetic and gives its specimen's truth.
 

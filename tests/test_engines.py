@@ -4,6 +4,8 @@ against a step-by-step reference. The PyBullet-only details stay in test_sim_phy
 
 from __future__ import annotations
 
+from typing import Any
+
 import mujoco
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ from mushroom_harvest.mjsim import experiments as mj_experiments
 from mushroom_harvest.mjsim.uproot import CONTROL_SPEC, MjUprootSim
 from mushroom_harvest.mushroom.model import pull_failure_force_N, root_stiffness, side_failure_force_N
 from mushroom_harvest.planning.planner import ENGINES, make_master
-from mushroom_harvest.scene import default_mushroom, generate_bed, single_mushroom_scene
+from mushroom_harvest.scene import Scene, default_mushroom, generate_bed, single_mushroom_scene
 from mushroom_harvest.sim import experiments as bullet_experiments
 from mushroom_harvest.sim.experiments import measure_stiffness
 from mushroom_harvest.sim.world import BedSim
@@ -51,7 +53,7 @@ def test_pull_and_side_failure_loads(engine: str) -> None:
         assert r.load[r.detach_index] == pytest.approx(f_side, rel=0.10)
 
 
-def _master(engine: str, friction: float, scene=None):  # type: ignore[no-untyped-def]
+def _master(engine: str, friction: float, scene: Scene | None = None) -> Any:
     cfg = Config().replace(mushroom={"cap_lateral_friction": friction})
     return make_master(engine, scene or single_mushroom_scene(), 0, cfg, 1)
 

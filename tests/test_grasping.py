@@ -8,6 +8,7 @@ import json
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -90,7 +91,7 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path: Path) -> None:
     marker = tmp_path / "ran"
 
     class Evil:
-        def __reduce__(self):  # type: ignore[no-untyped-def]
+        def __reduce__(self) -> tuple[Any, tuple[Path]]:
             return (Path.touch, (marker,))
 
     evil = tmp_path / "evil.pt"
@@ -146,7 +147,7 @@ def test_vgn_detector_reports_grasps_at_voxel_centres_in_the_world() -> None:
     class Fixed(VgnNet):
         """A network whose quality is one peak at voxel (20, 21, 9), rotation identity, width 4 voxels."""
 
-        def forward(self, x):  # type: ignore[no-untyped-def]
+        def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             q = torch.full((1, 40, 40, 40), 0.01)
             q[0, 20, 21, 9] = 1.0
             r = torch.zeros((1, 4, 40, 40, 40))

@@ -76,7 +76,7 @@ def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
     from mushroom_harvest.pipeline import Pick, _judge, _truth_of
     from mushroom_harvest.robot.world import RealWorld
 
-    def judged(world, mushroom_id: int, before: dict[int, bool]) -> Pick:  # type: ignore[no-untyped-def]
+    def judged(world: RealWorld, mushroom_id: int, before: dict[int, bool]) -> Pick:
         pick = Pick(index=1, detections=1, true_id=mushroom_id)
         log = SimpleNamespace(peak_grip_N={mushroom_id: 2.0}, max_tracking_error_rad=0.0, detached=[])
         _judge(world, pick, log, before, CFG)

@@ -1,4 +1,4 @@
-"""The engine-free root model (eq. 1-3) and the parameter bounds DESIGN.md section 3 asks for."""
+"""The engine-free root model (eq. 1-3) and the parameter bounds the README derives ("Parameters and why")."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mushroom_harvest.config import Config
+from mushroom_harvest.config import Config, MushroomConfig
 from mushroom_harvest.mushroom.geometry import mass_properties, volume_m3
 from mushroom_harvest.mushroom.model import (
     RootSection,
@@ -18,7 +18,7 @@ from mushroom_harvest.mushroom.model import (
     side_failure_force_N,
     stress_of,
 )
-from mushroom_harvest.scene import default_mushroom, generate_bed
+from mushroom_harvest.scene import MushroomSpec, default_mushroom, generate_bed
 
 
 def test_section_properties() -> None:
@@ -59,7 +59,7 @@ def test_failure_loads_and_why_bending_wins() -> None:
     d, h = 0.015, 0.035
     ratio = pull_failure_force_N(d, mat) / side_failure_force_N(d, h, mat)
     assert ratio == pytest.approx(8 * h / d)  # A h c / I
-    # DESIGN.md: 15-20x less force to bend than to pull for a harvest-size mushroom
+    # a side force needs 15-20x less force to bend than to pull for a harvest-size mushroom
     assert 12 < ratio < 25
 
 
@@ -75,13 +75,13 @@ def test_mass_integration_matches_closed_form_volume() -> None:
     assert mass_properties(*dims, 800.0).mass_kg == pytest.approx(800 * volume_m3(*dims), rel=1e-4)
 
 
-def _mass_and_com(spec, mat):  # type: ignore[no-untyped-def]
+def _mass_and_com(spec: MushroomSpec, mat: MushroomConfig) -> tuple[float, float]:
     p = spec.mass_properties(mat)
     return p.mass_kg, float(p.com_m[2])
 
 
 def test_ab_window_on_defaults() -> None:
-    """mu_B f_safe < S_y A + m g < mu_A f_safe (DESIGN.md section 3) for the default mushroom."""
+    """mu_B f_safe < S_y A + m g < mu_A f_safe (README, "Parameters and why") for the default mushroom."""
     cfg = Config()
     spec = default_mushroom()
     m, _ = _mass_and_com(spec, cfg.mushroom)
@@ -94,7 +94,7 @@ def test_ab_window_on_defaults() -> None:
 
 def test_every_generated_mushroom_stands_under_its_weight() -> None:
     """K_bend > m g h: the default E keeps every harvest-size mushroom upright (a mushroom below
-    the bound topples, DESIGN.md section 3)."""
+    the bound topples)."""
     cfg = Config()
     g = cfg.sim.gravity_m_s2
     worst = np.inf

@@ -10,15 +10,15 @@ from scipy.spatial.transform import Rotation
 
 from mushroom_harvest.config import Config
 from mushroom_harvest.hand import tcp_of, top_down
-from mushroom_harvest.motion.model import ArmModel, UnreachableError, angle_deg
 from mushroom_harvest.motion.pick import blend, interpolate_waypoints, polyline_distance
 from mushroom_harvest.motion.rrt import check_segment, plan_joint_path, seed_ompl
 from mushroom_harvest.motion.trajectory import check_limits, stretch_to_limits, time_joint_path, trapezoid
+from mushroom_harvest.panda import LIMITS, PARK_Q
 from mushroom_harvest.planning.waypoints import Waypoint
 from mushroom_harvest.real2sim import hand_yaw, orientation_with_yaw, spec_from_detection
-from mushroom_harvest.robot.panda import LIMITS, PARK_Q
 from mushroom_harvest.robot.world import RealWorld, perturb_materials
 from mushroom_harvest.scene import Bed, MushroomSpec, generate_bed, single_mushroom_scene
+from mushroom_harvest.sim.arm import ArmModel, UnreachableError, angle_deg
 
 CFG = Config()
 BASE_XYZ = (CFG.harvest.arm_base_x_m, CFG.harvest.arm_base_y_m, CFG.harvest.arm_base_z_m)

@@ -15,7 +15,7 @@ from mushroom_harvest.mushroom.model import (
     root_stress,
     side_failure_force_N,
 )
-from mushroom_harvest.scene import default_mushroom, generate_bed, single_mushroom_scene
+from mushroom_harvest.scene import MushroomSpec, default_mushroom, generate_bed, single_mushroom_scene
 from mushroom_harvest.sim.bullet import Pose
 from mushroom_harvest.sim.experiments import measure_stiffness, ramp_load
 from mushroom_harvest.sim.world import BedSim
@@ -34,7 +34,7 @@ def test_a_generated_bed_left_alone_stays_put() -> None:
 @pytest.mark.parametrize("spec", [default_mushroom(),
                                   default_mushroom(cap_diameter=0.052, cap_height=0.024, stem_diameter=0.018,
                                                    stem_height=0.04)], ids=["45mm", "52mm"])
-def test_virtual_stiffness_experiments_match_eq1(spec) -> None:  # type: ignore[no-untyped-def]
+def test_virtual_stiffness_experiments_match_eq1(spec: MushroomSpec) -> None:
     cfg = Config()
     want = root_stiffness(spec.stem_diameter, cfg.mushroom)
     got = measure_stiffness(spec, cfg)
@@ -43,7 +43,7 @@ def test_virtual_stiffness_experiments_match_eq1(spec) -> None:  # type: ignore[
     assert got["rot_Nm_rad"] == pytest.approx(want.rot_Nm_rad, rel=0.05)
 
 
-def _independent_von_mises(response_q: np.ndarray, spec, cfg: Config) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _independent_von_mises(response_q: np.ndarray, spec: MushroomSpec, cfg: Config) -> np.ndarray:
     k = root_stiffness(spec.stem_diameter, cfg.mushroom)
     return root_stress(k.pull_N_m * response_q[:, 0], k.bend_Nm_rad * np.abs(response_q[:, 1]),
                        k.rot_Nm_rad * response_q[:, 2], spec.stem_diameter)[3]

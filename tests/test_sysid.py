@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +143,7 @@ def _valid_file(tmp_path: Path, motion: str = "bend") -> Path:
     return path
 
 
-def _edit(path: Path, fn) -> tuple[Path, int]:  # type: ignore[no-untyped-def]
+def _edit(path: Path, fn: Callable[[list[str]], int]) -> tuple[Path, int]:
     """Apply ``fn(lines) -> line index changed`` and return the file and that 1-based line."""
     lines = path.read_text().splitlines()
     i = fn(lines)

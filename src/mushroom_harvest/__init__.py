@@ -1,10 +1,8 @@
-"""Robotic button-mushroom harvesting: Real2Sim2Real with MPPI-based uprooting planning."""
+"""Robotic button-mushroom harvesting: Real2Sim2Real with MPPI-based uprooting planning.
 
-from ._native import quiet_native_output
+The package imports no physics engine: ``sim/`` (PyBullet) and ``mjsim/`` (MuJoCo) load theirs
+when they are imported, so the planner (``planning.mppi``), the task and the configuration work
+without either.
+"""
 
 __version__ = "0.1.0"
-
-# PyBullet prints its build banner when first imported; import it here, quietly, so that no
-# command's output (or its one-line error) carries it.
-with quiet_native_output():
-    import pybullet  # noqa: F401

@@ -7,7 +7,9 @@ is a ``ConfigError`` printed as one line with a non-zero exit code, never a trac
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -85,7 +87,7 @@ def scene_check(path: str) -> None:
 
 # ----------------------------------------------------------------------------- simulation
 
-def _sim_options(f):  # type: ignore[no-untyped-def]
+def _sim_options(f: Callable[..., Any]) -> Callable[..., Any]:
     f = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
                      help="configuration file (YAML); defaults: paper Tables I-IV")(f)
     f = click.option("--scene", "scene_path", type=click.Path(dir_okay=False), default=None,
@@ -108,6 +110,14 @@ def sim_cmd(config_path: str | None, scene_path: str | None, target: int | None,
     from .sim.demo import run_scripted_demo
 
     result = run_scripted_demo(config_path, scene_path, target, friction, video, plot)
+    if video:
+        from .report.video import write_video
+
+        write_video(video, result.frames, fps=result.fps)
+    if plot:
+        from .report.plots import plot_demo
+
+        plot_demo(result, Path(plot))
     click.echo(result.summary())
 
 

@@ -60,7 +60,7 @@ class MushroomConfig:
     The stiffness values are the *simulation* values: the paper scales E from the measured
     ~0.5 MPa down to tens of kPa so that a 1 ms physics step stays stable (section III-A);
     ``measured_young_modulus_Pa`` keeps the measured value beside it. The yield stress is not
-    scaled (DESIGN.md section 3: the AB-test friction window pins it in absolute terms).
+    scaled: the AB-test friction window ``0.3 f_safe < S_y A + m g < 1.0 f_safe`` pins it in absolute terms.
 
     Why S_y = 8 kPa, L = 15 mm and E = 100 kPa (README, "Parameters and why"): S_y sits in the
     middle of the window ``0.3 f_safe < S_y A + m g < 1.0 f_safe`` (4-16 kPa for the default

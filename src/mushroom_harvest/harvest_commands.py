@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -89,7 +90,7 @@ _common = [
 ]
 
 
-def common(f):  # type: ignore[no-untyped-def]
+def common(f: Callable[..., Any]) -> Callable[..., Any]:
     for option in reversed(_common):
         f = option(f)
     return f

@@ -127,7 +127,6 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
             progress: Progress | None = None, workers: int | None = None) -> HarvestResult:
     """Run Algorithm 1 on ``scene`` (its materials perturbed to the true ones) until done."""
     from .grasping import make_detector, select_target
-    from .motion.model import ArmModel, UnreachableError
     from .motion.pick import UprootPlan, grasp_yaw, pick_segments
     from .motion.rrt import seed_ompl
     from .perception import PerceptionConfig
@@ -137,6 +136,7 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
     from .planning.uproot import grasp_opening_m, grip_command_N, grip_point
     from .real2sim import hand_yaw, scene_from_detections
     from .robot.world import ExecutionLog, RealWorld, perturb_materials
+    from .sim.arm import ArmModel, UnreachableError
     from .sim.render import OrbitCamera
 
     wall0 = time.perf_counter()

@@ -246,7 +246,7 @@ def _footprint(spec: MushroomSpec) -> float:
 
 @dataclass(frozen=True)
 class BedGenerator:
-    """Realistic harvest-size beds. Sizes from DESIGN.md section 3: caps 35-55 mm, stems
+    """Realistic harvest-size beds. Harvest sizes: caps 35-55 mm, stems
     10-20 mm thick and 25-45 mm tall; tilts small; a share of mushrooms grow in touching clusters."""
 
     size: tuple[float, float] = (0.30, 0.30)

@@ -10,9 +10,11 @@ import click
 from ..config import Config, ConfigError, load_config
 from ..scene import load_scene
 from . import DETECTORS, make_detector, select_target
+from .grasp import Grasp
+from .select import TargetSelection
 
 
-def grasps_json(grasps, selection) -> dict[str, object]:  # type: ignore[no-untyped-def]
+def grasps_json(grasps: list[Grasp], selection: TargetSelection | None) -> dict[str, object]:
     """``{"grasps": [...], "target": {"mushroom_index": i, "grasp_index": j} or null}``."""
     target = None if selection is None else {"mushroom_index": selection.mushroom_index,
                                              "grasp_index": selection.grasp_index}

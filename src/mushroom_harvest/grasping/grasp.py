@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -31,9 +32,9 @@ class Grasp:
                 "width": round(float(self.width), 6), "quality": round(float(self.quality), 4)}
 
     @staticmethod
-    def from_dict(data: dict[str, object]) -> Grasp:
+    def from_dict(data: dict[str, Any]) -> Grasp:
         return Grasp(np.asarray(data["position"], dtype=float), np.asarray(data["orientation"], dtype=float),
-                     float(data["width"]), float(data["quality"]))  # type: ignore[arg-type]
+                     float(data["width"]), float(data["quality"]))
 
     @property
     def approach(self) -> np.ndarray:

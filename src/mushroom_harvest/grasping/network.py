@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as fn
@@ -26,6 +26,10 @@ from torch import nn
 from ..config import ConfigError
 
 CHECKPOINT_FORMAT = "mushroom-harvest vgn v1"
+
+
+#: Filters of the encoder's or decoder's three stages.
+Filters = tuple[int, int, int]
 
 
 @dataclass(frozen=True)
@@ -40,8 +44,9 @@ class NetConfig:
     def scaled(width_scale: float, resolution: int = 40) -> NetConfig:
         """VGN's filters times ``width_scale`` (at least 2 each)."""
         base = NetConfig(resolution)
-        return NetConfig(resolution, tuple(max(2, round(c * width_scale)) for c in base.encoder),  # type: ignore[arg-type]
-                         tuple(max(2, round(c * width_scale)) for c in base.decoder))  # type: ignore[arg-type]
+        enc = cast(Filters, tuple(max(2, round(c * width_scale)) for c in base.encoder))
+        dec = cast(Filters, tuple(max(2, round(c * width_scale)) for c in base.decoder))
+        return NetConfig(resolution, enc, dec)
 
     def to_dict(self) -> dict[str, Any]:
         return {"resolution": self.resolution, "encoder": list(self.encoder), "decoder": list(self.decoder)}
@@ -54,7 +59,7 @@ class NetConfig:
         res = int(d["resolution"])
         if res % 8:
             raise ValueError(f"resolution {res} is not a multiple of 8")
-        return NetConfig(res, enc, dec)  # type: ignore[arg-type]
+        return NetConfig(res, cast(Filters, enc), cast(Filters, dec))
 
 
 def _conv(cin: int, cout: int, k: int, stride: int = 1) -> nn.Conv3d:

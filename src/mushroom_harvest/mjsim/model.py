@@ -172,6 +172,14 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
     return k, kp, rest
 
 
+def _joint_qpos(model: mujoco.MjModel, name: str) -> int:
+    return int(model.joint(name).qposadr[0])
+
+
+def _sensor_adr(model: mujoco.MjModel, name: str) -> int:
+    return int(model.sensor_adr[model.sensor(name).id])
+
+
 def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, np.ndarray],
                        opening_m: float, physics_dt_s: float, hold_timeconst_s: float | None = None) -> UprootModel:
     """The MuJoCo model of ``scene`` with the hand at the flange pose ``hand_pose`` (position,
@@ -245,9 +253,9 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
                                    k, kp, rest))
     return UprootModel(
         model=model, mushrooms=tuple(index), hand_qpos=int(model.joint("hand_free").qposadr[0]),
-        finger_qpos=tuple(int(model.joint(f"finger_{n}_slide").qposadr[0]) for n in ("left", "right")),  # type: ignore[arg-type]
-        finger_ctrl=tuple(int(model.actuator(f"finger_{n}_motor").id) for n in ("left", "right")),  # type: ignore[arg-type]
-        touch_sensor=tuple(int(model.sensor_adr[model.sensor(f"touch_{n}").id]) for n in ("left", "right")),  # type: ignore[arg-type]
+        finger_qpos=(_joint_qpos(model, "finger_left_slide"), _joint_qpos(model, "finger_right_slide")),
+        finger_ctrl=(int(model.actuator("finger_left_motor").id), int(model.actuator("finger_right_motor").id)),
+        touch_sensor=(_sensor_adr(model, "touch_left"), _sensor_adr(model, "touch_right")),
         n_eq=int(model.neq), opening_m=float(opening_m))
 
 

@@ -280,21 +280,20 @@ class MjUprootSim:
         states, sens = pool.rollout(um.model, datas, start[None], control, control_spec=CONTROL_SPEC)
         t_step = time.perf_counter() - t0
         n = len(um.mushrooms)
+        t1 = time.perf_counter()
+        vm = self._von_mises(states)                                            # (K, N, n)
         alive = np.broadcast_to(self.attached_all, (k, n)).copy()
         fail_step = np.full((k, n), -1)
         begin = np.zeros(k, dtype=int)
-        todo = np.arange(k)
+        todo = np.arange(k) if self.attached_all.any() else np.arange(0)     # nothing left to fail
         steps = np.arange(nsteps)
         nu = self._nu
-        t_fail = 0.0
         while todo.size:
-            t1 = time.perf_counter()
-            vm = self._von_mises(states[todo])                                  # (m, N, n)
-            cross = (vm > self._yield) & alive[todo][:, None, :] & (steps[None, :, None] >= begin[todo][:, None, None])
+            later = steps[None, :, None] >= begin[todo][:, None, None]           # not scanned yet
+            cross = (vm[todo] > self._yield) & alive[todo][:, None, :] & later
             any_step = cross.any(axis=2)
             has = any_step.any(axis=1)
             if not has.any():
-                t_fail += time.perf_counter() - t1
                 break
             rows = todo[has]
             s = np.argmax(any_step[has], axis=1)
@@ -311,27 +310,22 @@ class MjUprootSim:
             rem = nsteps - 1 - s
             keep = rem > 0
             rows, s, rem, ctl = rows[keep], s[keep], rem[keep], ctl[keep]
-            t_fail += time.perf_counter() - t1
             if rows.size == 0:
                 break
-            t1 = time.perf_counter()
             length = int(rem.max())
             idx = s[:, None] + 1 + np.arange(length)[None, :]
             valid = idx < nsteps
-            idx_c = np.minimum(idx, nsteps - 1)
-            sub_ctl = ctl[np.arange(len(rows))[:, None], idx_c]
-            new_states, new_sens = pool.rollout(um.model, datas, states[rows, s], sub_ctl,
-                                                      control_spec=CONTROL_SPEC)
+            sub_ctl = ctl[np.arange(len(rows))[:, None], np.minimum(idx, nsteps - 1)]
+            new_states, new_sens = pool.rollout(um.model, datas, states[rows, s], sub_ctl, control_spec=CONTROL_SPEC)
             r = np.broadcast_to(rows[:, None], idx.shape)[valid]
             states[r, idx[valid]] = new_states[valid]
             sens[r, idx[valid]] = new_sens[valid]
+            vm[rows] = self._von_mises(states[rows])
             begin[rows] = s + 1
             todo = rows
-            t_fail += time.perf_counter() - t1
-        vm_all = self._von_mises(states)
         before = (fail_step[:, None, :] < 0) | (steps[None, :, None] <= fail_step[:, None, :])
-        start_alive = self.attached_all[None, None, :]
-        vm_all = np.where(before & start_alive, vm_all, 0.0)
+        vm_all = np.where(before & self.attached_all[None, None, :], vm, 0.0)
+        t_fail = time.perf_counter() - t1
         touch = sens[..., list(um.touch_sensor)]
         return Trajectory(states, touch, vm_all, fail_step), {"stepping_s": t_step, "failure_s": t_fail}
 

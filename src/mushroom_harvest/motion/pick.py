@@ -25,10 +25,10 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from ..config import Config, ConfigError
 from ..hand import top_down
+from ..panda import PARK_Q
 from ..planning.waypoints import Waypoint
-from ..robot.panda import PARK_Q
 from ..scene import MushroomSpec
-from .model import ArmModel, UnreachableError
+from ..sim.arm import ArmModel, UnreachableError
 from .rrt import plan_joint_path
 from .trajectory import Segment, check_limits, stretch_to_limits, time_dense_path, time_joint_path
 
@@ -149,7 +149,7 @@ def grasp_yaw(model: ArmModel, grasp_tcp: np.ndarray, yaw_rad: float, q_seed: np
     a twin ``yaw + pi`` (a parallel-jaw grasp is symmetric); of the two, the one with the most
     margin to the joint limits (the Panda's last joint spans 5.93 rad, less than a turn). Raises
     UnreachableError with the reason of the detector's own yaw when none fits."""
-    from ..robot.panda import LIMITS
+    from ..panda import LIMITS
 
     model.ignored = {target_id}
     first_reason = ""

@@ -16,8 +16,8 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
-from ..robot.panda import LIMITS
-from .model import ArmModel, UnreachableError
+from ..panda import LIMITS
+from ..sim.arm import ArmModel, UnreachableError
 
 ou.setLogLevel(ou.LogLevel.LOG_WARN)
 _seeded: list[int] = []

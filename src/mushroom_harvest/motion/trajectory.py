@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..robot.panda import LIMITS
+from ..panda import LIMITS
 
 
 @dataclass

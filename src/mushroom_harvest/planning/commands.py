@@ -13,10 +13,10 @@ import numpy as np
 
 from ..config import Config, ConfigError, load_config
 from ..scene import Scene, load_scene, single_mushroom_scene
-from .planner import PlanResult, plan_uprooting
+from .planner import PlanResult, Progress, plan_uprooting
 
 
-def _progress_bar(label: str):  # type: ignore[no-untyped-def]
+def _progress_bar(label: str) -> tuple[Any, Progress]:
     """A rich progress bar with the live cost and root stress; returns (context, callback)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -61,7 +61,7 @@ def _configured(config_path: str | None, friction: float | None, samples: int | 
     return cfg.replace(**changes)
 
 
-def _camera(scene: Scene, target: int):  # type: ignore[no-untyped-def]
+def _camera(scene: Scene, target: int) -> Any:
     from ..sim.render import OrbitCamera
 
     spec = scene.by_id(target)

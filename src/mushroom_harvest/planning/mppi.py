@@ -1,6 +1,6 @@
 """Model Predictive Path Integral control, engine-free, after tud-airlab's mppi_torch "halton-spline".
 
-One update (DESIGN.md section 4, paper section III-B):
+One update (paper section III-B; the reference implementation mppi_torch, "halton-spline"):
 
 1. shift the previous mean plan one step, repeating its last action (so is the previous best);
 2. draw standard noise (K, T, U) from the sampler (``sampling.py``);
@@ -29,6 +29,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,7 @@ class MppiSettings:
         ``sigma`` defaults to ``[sigma_twist] * 6 + [sigma_grip]`` (``twist_grip_sigma``), read as a std;
         ``sigma_is_variance=True`` takes its square root instead (mppi_torch's reading).
         """
-        values: dict[str, object] = {"samples": cfg.samples, "horizon": cfg.horizon, "sampling": cfg.sampling,
+        values: dict[str, Any] = {"samples": cfg.samples, "horizon": cfg.horizon, "sampling": cfg.sampling,
                                      "sigma": tuple(twist_grip_sigma(cfg)), "discount": cfg.discount}
         # Fields that may join MppiConfig later; taken from it once they are there.
         for name in ("knot_scale", "spline_degree", "halton_blocks", "initial_beta"):
@@ -104,8 +105,8 @@ class MppiSettings:
                 raise ConfigError(f"mppi.{key}: unknown setting (allowed: {', '.join(sorted(known))})")
         values.update(overrides)
         if sigma_is_variance:
-            values["sigma"] = tuple(math.sqrt(float(s)) for s in values["sigma"])  # type: ignore[union-attr]
-        return cls(**values)  # type: ignore[arg-type]
+            values["sigma"] = tuple(math.sqrt(float(s)) for s in values["sigma"])
+        return cls(**values)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ Halton-spline, as mppi_torch does it, with two deliberate changes:
    ``splrep`` per sample and action). The spline is linear in its knots, so the whole smoothing is
    one precomputed (T x n_knots) basis matrix from ``BSpline.design_matrix``; with the pool fixed,
    the smoothed pool itself is computed once and an update only copies a block (``splrep`` per
-   sample per iteration costs 12-18 ms, DESIGN.md section 4). Each row of the basis is scaled to
+   sample per iteration costs 12-18 ms, measured here). Each row of the basis is scaled to
    unit norm, so that with independent unit knots every step has exactly unit variance (a raw
    B-spline averages its knots and would shrink the std between them to ~0.65).
    Degree 1 reproduces mppi_torch's piecewise-linear noise; the default 3 is smoother.

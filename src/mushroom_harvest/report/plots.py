@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 if TYPE_CHECKING:
+    from ..planning.planner import PlanResult
     from ..sim.demo import DemoResult
 
 
@@ -48,10 +49,10 @@ def plot_demo(result: DemoResult, path: Path) -> Path:
     return path
 
 
-def plot_plan(result, path: Path) -> Path:  # type: ignore[no-untyped-def]
+def plot_plan(result: PlanResult, path: Path) -> Path:
     """plan.png: the cost terms, Von Mises stress against S_y, grip force against f_safe, tilt
     and lift over the master's time."""
-    from ..planning.uproot import Q
+    from ..task import Q
 
     q = result.log.array()
     t = np.asarray(result.log.t_s)
@@ -91,7 +92,7 @@ def plot_plan(result, path: Path) -> Path:  # type: ignore[no-untyped-def]
     return path
 
 
-def plot_abtest(case_a, case_b, path: Path) -> Path:  # type: ignore[no-untyped-def]
+def plot_abtest(case_a: PlanResult, case_b: PlanResult, path: Path) -> Path:
     """A Fig. 7-like figure: key frames of case A (top) and case B (bottom): the start, half way
     to detachment, detachment, and the end of the plan."""
     rows = [("A: cap friction 1.0", case_a), ("B: cap friction 0.3", case_b)]

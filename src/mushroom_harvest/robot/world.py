@@ -1,4 +1,4 @@
-"""The "real world" (DESIGN.md section 1): the Panda beside a bed of mushrooms with *true* parameters.
+"""The "real world" (README, "The harvesting loop"): the Panda beside a bed of mushrooms with *true* parameters.
 
 It is a separate, richer simulation than the planner's master: the full arm under joint position
 control with the Panda's limits, the project's hand on its flange, a drop-off bin, and mushrooms
@@ -18,15 +18,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet
 
 from ..config import Config
+from ..panda import PARK_Q
 from ..scene import Scene
 from ..sim.bullet import Pose
 from ..sim.gripper import FINGERS, Gripper
 from ..sim.mushroom import CAP_LINK
+from ..sim.panda import HAND_LINK, PandaArm
 from ..sim.world import BedSim
-from .panda import HAND_LINK, PARK_Q, PandaArm
 
 BIN_HALF_M = 0.07
 MIN_CAP_FRICTION = 0.01   # the floor of any drawn or worst-case cap friction
@@ -79,7 +79,7 @@ class RealWorld:
         self.gripper = Gripper(self.world, cfg.gripper, Pose.of((0, 0, 0)), mount=(self.arm.body, HAND_LINK))
         for link in (5, 6, 7):   # the hand touches the wrist only through its mount
             for hand_link in (-1, *FINGERS):
-                self.world.p.setCollisionFilterPair(self.arm.body.uid, self.gripper.body.uid, link, hand_link, 0)
+                self.world.disable_collision(self.arm.body, link, self.gripper.body, hand_link)
         self.sim.gripper = self.gripper
         self.bin_centre = np.array([h.drop_x_m, h.drop_y_m, scene.bed.casing_height])
         self._build_bin()
@@ -94,12 +94,7 @@ class RealWorld:
         for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             half = (0.005, BIN_HALF_M, BIN_WALL_M / 2) if sx else (BIN_HALF_M, 0.005, BIN_WALL_M / 2)
             parts.append((half, (sx * BIN_HALF_M, sy * BIN_HALF_M, BIN_WALL_M / 2)))
-        col = w.collision_shapes(shapeTypes=[pybullet.GEOM_BOX] * 5, halfExtents=[p[0] for p in parts],
-                                 collisionFramePositions=[p[1] for p in parts])
-        vis = w.visual_shapes(shapeTypes=[pybullet.GEOM_BOX] * 5, halfExtents=[p[0] for p in parts],
-                              visualFramePositions=[p[1] for p in parts], rgbaColors=[BIN_RGBA] * 5)
-        self.bin = w.multibody(baseMass=0.0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
-                               basePosition=c.tolist())
+        self.bin = w.static_boxes([p[0] for p in parts], [p[1] for p in parts], BIN_RGBA, c.tolist())
 
     # -- stepping
     def settle(self, seconds: float, log: ExecutionLog | None = None,

@@ -84,6 +84,17 @@ class World:
     def multibody(self, **kwargs: object) -> Body:
         return Body(self, self.p.createMultiBody(**kwargs))
 
+    def static_boxes(self, halves: Sequence[Sequence[float]], offsets: Sequence[Sequence[float]],
+                     rgba: Sequence[float], position: Sequence[float]) -> Body:
+        """One static body of boxes (half extents, offsets from ``position``), all one colour."""
+        n = len(halves)
+        col = self.collision_shapes(shapeTypes=[pybullet.GEOM_BOX] * n, halfExtents=list(halves),
+                                    collisionFramePositions=list(offsets))
+        vis = self.visual_shapes(shapeTypes=[pybullet.GEOM_BOX] * n, halfExtents=list(halves),
+                                 visualFramePositions=list(offsets), rgbaColors=[list(rgba)] * n)
+        return self.multibody(baseMass=0.0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                              basePosition=list(position))
+
     def fixed_constraint(self, parent: Body, parent_link: int, child: Body | None, child_link: int,
                          parent_frame: Pose, child_frame: Pose, max_force_N: float) -> Constraint:
         """A fixed joint between a body link and another (``child=None``: the world)."""

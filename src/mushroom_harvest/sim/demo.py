@@ -10,8 +10,8 @@ does, at a far lower force: the mechanics behind the paper's AB test.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -49,6 +49,8 @@ class DemoResult:
     steps_per_s: float
     log: DemoLog
     video: str | None
+    frames: list = field(default_factory=list)   # RGB frames when a video was asked for
+    fps: float = 0.0
 
     def summary(self) -> str:
         if self.detached:
@@ -72,6 +74,8 @@ def _rotate_about(pose: Pose, pivot: np.ndarray, rot: Rotation) -> Pose:
 def run_scripted_demo(config_path: str | None, scene_path: str | None, target: int | None,
                       friction: float | None, video: str | None, plot: str | None,
                       frame_every: int = 2) -> DemoResult:
+    """The scripted interaction; the caller writes ``result.frames`` to ``video`` and the plot
+    (``report``), so that the engine package depends on no report code."""
     cfg = load_config(config_path)
     if friction is not None:
         cfg = cfg.replace(mushroom={"cap_lateral_friction": friction})
@@ -95,7 +99,7 @@ def run_scripted_demo(config_path: str | None, scene_path: str | None, target: i
     bend_axis = Rotation.from_quat(grasp.orientation).apply([1.0, 0.0, 0.0])  # across the fingers
     pivot = np.asarray(spec.position)
 
-    def phase_steps(name: str, seconds: float, motion) -> None:  # type: ignore[no-untyped-def]
+    def phase_steps(name: str, seconds: float, motion: Callable[[float], Pose] | None) -> None:
         n = round(seconds / dt)
         for k in range(n):
             step = sim.step_control(None if motion is None else motion((k + 1) / n))
@@ -131,14 +135,6 @@ def run_scripted_demo(config_path: str | None, scene_path: str | None, target: i
         tilt_at = log.tilt_deg[min(k, len(log.tilt_deg) - 1)]
     result = DemoResult(target_id, detach_t is not None, detach_t, tilt_at, max(log.grip_N),
                         m.material.yield_stress_Pa, f_safe, steps / wall if wall > 0 else 0.0, log,
-                        video)
+                        video, frames if video else [], 1.0 / (dt * frame_every))
     sim.close()
-    if video:
-        from ..report.video import write_video
-
-        write_video(video, frames, fps=1.0 / (dt * frame_every))
-    if plot:
-        from ..report.plots import plot_demo
-
-        plot_demo(result, Path(plot))
     return result

@@ -13,6 +13,8 @@ the response read from the root joints, the slope fitted by least squares.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -77,7 +79,8 @@ def ramp_load(spec: MushroomSpec, cfg: Config, mode: str, peak: float, duration_
         sim.close()
 
 
-def measure_stiffness(spec: MushroomSpec, cfg: Config, ramp=None) -> dict[str, float]:  # type: ignore[no-untyped-def]
+def measure_stiffness(spec: MushroomSpec, cfg: Config,
+                      ramp: Callable[..., LoadResponse] | None = None) -> dict[str, float]:
     """Simulated K_pull (N/m), K_bend (N m/rad) and K_rot (N m/rad) of ``spec`` under ``cfg``,
     each from a ramp to half the failure load (``ramp``: another engine's ``ramp_load``)."""
     ramp = ramp_load if ramp is None else ramp

@@ -47,7 +47,7 @@ STEM_RGBA = (0.97, 0.95, 0.9, 1.0)
 
 @dataclass(frozen=True)
 class RootWrench:
-    """Elastic root wrench (spring part of the PD law only; DESIGN.md section 3)."""
+    """Elastic root wrench (spring part of the PD law only: damping would let fast jerks spike it)."""
 
     axial_N: float
     bending_Nm: float

@@ -127,7 +127,7 @@ it came from, the standing check below and any warning. The paper lowers E from 
 The scale is explicit: ``--scale``, by default the base configuration's
 ``young_modulus_Pa / measured_young_modulus_Pa`` (the defaults' ratio, or ``--config``'s), and
 both the measured and the scaled E are written. nu and the anisotropy are ratios and carry over.
-S_y is not scaled: DESIGN.md section 3 shows the grip-friction window of the AB test pins it in
+S_y is not scaled: the grip-friction window of the AB test (README, "Parameters and why") pins it in
 absolute terms, while E only sets how far the root deflects before it fails (failure strain
 S_y / E, 1 / scale times larger in simulation than in the measurement).
 

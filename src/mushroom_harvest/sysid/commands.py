@@ -82,7 +82,7 @@ def trial_lines(result: SysIdResult) -> list[str]:
 
 
 def standing_check(cfg: Config) -> str:
-    """DESIGN.md section 3's bound K_bend > m g h for the default mushroom under ``cfg``."""
+    """The stability bound K_bend > m g h (README, "Parameters and why") for the default mushroom under ``cfg``."""
     from ..scene import default_mushroom
 
     spec = default_mushroom()
@@ -117,8 +117,8 @@ def params_text(result: SysIdResult, scale: float, scale_note: str, root_length:
         f"#   = {m['measured_young_modulus_Pa']:.4g} Pa * {scale:.4g} = {m['young_modulus_Pa']:.4g} Pa; "
         f"scale: {scale_note}",
         "#   poisson_ratio and bend_anisotropy are ratios and carry over unchanged; yield_stress_Pa is NOT scaled",
-        "#   (DESIGN.md section 3: the grip-friction window pins S_y in absolute terms; E only sets how far the",
-        "#   root deflects before it fails).",
+        "#   (README, \"Parameters and why\": the grip-friction window pins S_y in absolute terms; E only sets",
+        "#   how far the root deflects before it fails).",
     ]
     if root_length == "measured":
         lines.append(f"# root_length_m = the specimens' median root length {result.root_length_m:.4g} m (--root-length "

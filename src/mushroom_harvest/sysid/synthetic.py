@@ -41,7 +41,7 @@ from .reader import MOTIONS, Trial
 
 @dataclass(frozen=True)
 class Material:
-    """The truth a synthetic trial is made from (measured, unscaled values; DESIGN.md section 3)."""
+    """The truth a synthetic trial is made from (measured, unscaled values; README, "Parameters and why")."""
 
     young_modulus_Pa: float = 5.0e5
     poisson_ratio: float = 0.3

@@ -21,10 +21,11 @@ from scipy.spatial.transform import Rotation
 
 from ..config import Config
 from ..hand import TCP_OFFSET_M
-from ..robot.panda import ARM_JOINTS, ARM_LINKS, HAND_LINK, LIMITS, load_panda
+from ..panda import ARM_JOINTS, LIMITS
 from ..scene import Bed, MushroomSpec
-from ..sim.bullet import Body, Pose, World
-from ..sim.gripper import Gripper
+from .bullet import Body, Pose, World
+from .gripper import Gripper
+from .panda import ARM_LINKS, HAND_LINK, load_panda
 
 IK_POSITION_TOL_M = 5e-4
 IK_ANGLE_TOL_DEG = 0.5

@@ -22,32 +22,13 @@ import numpy as np
 import pybullet
 import pybullet_data
 
-from ..sim.bullet import Body, Pose, World
+from ..panda import ARM_JOINTS, LIMITS, PARK_Q
+from .bullet import Body, Pose, World
 
 PANDA_URDF = os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
-ARM_JOINTS: tuple[int, ...] = tuple(range(7))
 HAND_LINK = 8                      # panda_hand: the frame the project's hand is mounted in
 HIDDEN_LINKS = (8, 9, 10, 11)      # the URDF's hand, fingers and grasp target
 ARM_LINKS = tuple(range(-1, 8))    # base and links 1-8 (what collides)
-
-
-class PandaLimits:
-    """Joint limits of the Franka Emika Panda (datasheet; positions from the URDF)."""
-
-    lower: np.ndarray = np.array([-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671])
-    upper: np.ndarray = np.array([2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671])
-    velocity: np.ndarray = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
-    acceleration: np.ndarray = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
-    torque: np.ndarray = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
-
-    def within(self, q: np.ndarray, tol: float = 1e-6) -> bool:
-        q = np.asarray(q)
-        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
-
-
-LIMITS = PandaLimits()
-#: Where the arm waits while the bed is scanned: folded up over its base, out of the camera's view.
-PARK_Q = np.array([0.0, -1.3, 0.0, -2.8, 0.0, 1.6, 0.785])
 
 
 def load_panda(world: World, base: Pose) -> Body:
