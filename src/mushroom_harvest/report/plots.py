@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -12,8 +12,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 if TYPE_CHECKING:
-    from ..planning.planner import PlanResult
     from ..sim.demo import DemoResult
+
+#: A ``planning.planner.PlanResult`` (not imported: the planner's commands import this module).
+PlanResult = Any
 
 
 def plot_demo(result: DemoResult, path: Path) -> Path:
