@@ -42,10 +42,10 @@ import numpy as np
 
 from mushroom_harvest.perception import PerceptionConfig
 from mushroom_harvest.perception.bedframe import apply
-from mushroom_harvest.perception.commands import scan_scene
 from mushroom_harvest.perception.detect import detect, peak_rss_mb
 from mushroom_harvest.perception.inputs import write_cloud, write_recording
 from mushroom_harvest.perception.metrics import evaluate
+from mushroom_harvest.perception.perceive import scan_scene
 from mushroom_harvest.perception.synthetic import (
     moved_frames,
     moved_spec,

@@ -39,9 +39,9 @@ from mushroom_harvest.config import Config
 from mushroom_harvest.grasping import make_detector, select_target
 from mushroom_harvest.grasping.trial import OUTCOMES, GraspTrialSim
 from mushroom_harvest.grasping.vgn import SHIPPED_CHECKPOINT, VgnDetector, VgnSettings, predict
-from mushroom_harvest.perception.commands import scan_scene
 from mushroom_harvest.perception.estimate import Detection
 from mushroom_harvest.perception.metrics import in_clusters
+from mushroom_harvest.perception.perceive import scan_scene
 from mushroom_harvest.scene import Scene, generate_bed
 
 MATCH_M = 0.015

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from mushroom_harvest.perception import PerceptionConfig
-from mushroom_harvest.perception.commands import STAGES, scan_scene
 from mushroom_harvest.perception.metrics import evaluate, in_clusters
+from mushroom_harvest.perception.perceive import STAGES, scan_scene
 from mushroom_harvest.perception.scan import pose_error
 from mushroom_harvest.scene import generate_bed
 

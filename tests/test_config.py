@@ -79,3 +79,21 @@ def test_exponent_floats_without_a_sign_are_numbers(tmp_path: Path) -> None:
     path.write_text("mushroom: {young_modulus_Pa: 5e4, yield_stress_Pa: 8.0e3}\n")
     cfg = load_config(path)
     assert cfg.mushroom.young_modulus_Pa == 5e4 and cfg.mushroom.yield_stress_Pa == 8e3
+
+
+def test_perception_is_a_section_of_the_one_configuration() -> None:
+    """``config show`` lists perception's keys, a YAML reaches them, and a replace merges one
+    level down without resetting the section's other keys."""
+    from mushroom_harvest.config import describe
+
+    text = describe()
+    assert "perception:" in text and "\n  scan:\n" in text and "    views: 6" in text
+    cfg = Config.from_dict({"perception": {"scan": {"views": 4}, "noise": {"model": "none"}}})
+    assert cfg.perception.scan.views == 4 and cfg.perception.noise.model == "none"
+    moved = cfg.replace(perception={"scan": {"radius_m": 0.5}})
+    assert moved.perception.scan.views == 4 and moved.perception.scan.radius_m == 0.5
+    assert Config.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="perception: scan.views"):
+        Config.from_dict({"perception": {"scan": {"views": 0}}})
+    with pytest.raises(ConfigError, match="camera.far_m"):
+        Config.from_dict({"perception": {"camera": {"far_m": 0.01}}})

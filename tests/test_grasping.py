@@ -349,7 +349,7 @@ def test_analytic_yaw_closes_away_from_a_touching_neighbour(angle_deg: float) ->
 
 
 def test_analytic_detector_grasps_a_real_scan() -> None:
-    from mushroom_harvest.perception.commands import scan_scene
+    from mushroom_harvest.perception.perceive import scan_scene
 
     scene = single_mushroom_scene()
     res = scan_scene(scene, seed=3)

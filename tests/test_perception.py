@@ -24,7 +24,7 @@ from mushroom_harvest.perception.camera import (
     depth_from_buffer,
     stereo_sigma_m,
 )
-from mushroom_harvest.perception.commands import scan_cmd, scan_scene
+from mushroom_harvest.perception.commands import scan_cmd
 from mushroom_harvest.perception.estimate import (
     Detection,
     estimate_mushrooms,
@@ -34,6 +34,7 @@ from mushroom_harvest.perception.estimate import (
 )
 from mushroom_harvest.perception.fusion import fuse, vgn_origin
 from mushroom_harvest.perception.metrics import evaluate, in_clusters
+from mushroom_harvest.perception.perceive import scan_scene
 from mushroom_harvest.perception.scan import arc_poses, capture_scan, look_at, refine_poses, rigid
 from mushroom_harvest.scene import Bed, MushroomSpec, Scene, generate_bed
 from mushroom_harvest.sim.world import BedSim

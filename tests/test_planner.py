@@ -24,6 +24,7 @@ from mushroom_harvest.planning.uproot import (
 )
 from mushroom_harvest.planning.waypoints import extract_waypoints, max_deviation
 from mushroom_harvest.scene import single_mushroom_scene
+from mushroom_harvest.task import CAP, TCP
 
 
 def _quantities(n: int) -> np.ndarray:
@@ -34,8 +35,8 @@ def test_cost_terms_follow_eq4_to_7() -> None:
     cfg = Config()
     goal = np.array([0.0, 0.0, 0.1])
     q = _quantities(4)
-    q[:, 0:3] = [0.0, 0.0, 0.05]           # TCP
-    q[:, 3:6] = [0.0, 0.01, 0.05]          # cap, 1 cm beside the TCP
+    q[:, TCP] = [0.0, 0.0, 0.05]
+    q[:, CAP] = [0.0, 0.01, 0.05]          # 1 cm beside the TCP
     q[:, Q["grip_N"]] = [2.0, 2.99, 3.01, 5.0]
     q[:, Q["attached"]] = [1, 1, 0, 0]
     q[:, Q["von_mises_Pa"]] = [1000.0, 9000.0, 0.0, 0.0]
@@ -184,7 +185,7 @@ def test_coarse_rollouts_track_the_master(mu: float, twist: tuple[float, ...], e
         before = slice(0, min(fail_fine, fail_coarse) - 1)
         for name in ("von_mises_Pa", "axial_Pa", "bending_Pa"):
             assert np.abs(fine[before, Q[name]] - coarse[before, Q[name]]).max() < 0.1 * s_y, name
-        assert np.abs(fine[:, 3:6] - coarse[:, 3:6]).max() < 5e-4
+        assert np.abs(fine[:, CAP] - coarse[:, CAP]).max() < 5e-4
     finally:
         master.close()
         twin.close()
@@ -293,3 +294,25 @@ def test_reduced_ab_test_pull_at_high_friction_bend_at_low(cap_diameter_m: float
     for r in (a, b):  # the detach waypoint is the first logged pose after the failure
         det = next(w for w in r.waypoints if w.label == "detach")
         assert 0.0 <= det.t - r.detach_time_s < Config().sim.control_dt_s
+
+
+def test_every_cost_term_is_declared_once_with_its_weights() -> None:
+    """The total is the sum of the declared terms, each term's weights are configuration keys,
+    and every weight in ``cost:`` belongs to exactly one term."""
+    from dataclasses import fields
+
+    from mushroom_harvest.config import CostConfig
+    from mushroom_harvest.task import COST_TERMS
+
+    weights = [w for term in COST_TERMS for w in term.weights]
+    assert len(weights) == len(set(weights))
+    assert set(weights) == {f.name for f in fields(CostConfig) if f.name.startswith("w_")}
+    q = _quantities(3)
+    q[:, Q["grip_N"]] = [1.0, 4.0, 5.0]
+    q[:, Q["neighbours_detached"]] = [0, 1, 2]
+    terms = picking_cost(q, np.array([0.0, 0.0, 0.1]), Config(), 8000.0)
+    assert set(terms.values) == {t.name for t in COST_TERMS}
+    np.testing.assert_allclose(terms.total, sum(terms.values.values()))
+    for term in COST_TERMS:   # switching a term's weights off zeroes it
+        off = Config().replace(cost=dict.fromkeys(term.weights, 0.0))
+        assert not picking_cost(q, np.array([0.0, 0.0, 0.1]), off, 8000.0).values[term.name].any(), term.name

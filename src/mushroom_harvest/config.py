@@ -24,7 +24,7 @@ import math
 import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, ClassVar, get_type_hints
 
 import yaml
 
@@ -51,6 +51,33 @@ def _range_text(meta: dict[str, Any]) -> str:
     left = "" if lo is None else f"{lo} {'<' if meta.get('lo_open', True) else '<='} "
     right = "" if hi is None else f" <= {hi}"
     return f"{left}x{right}" if (lo is not None or hi is not None) else "any value"
+
+
+class Sectioned:
+    """A configuration made of named sections (``SECTIONS``: name -> dataclass): validated
+    construction from a mapping and validated copies, written once for ``Config`` and its
+    ``perception`` section. ``check`` holds the cross-field rules a single range cannot say."""
+
+    SECTIONS: ClassVar[dict[str, type]] = {}
+    WHERE: ClassVar[str] = "config"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None, where: str | None = None) -> Any:
+        """Build a validated configuration; raise ConfigError (one line) on the first problem."""
+        where = cls.WHERE if where is None else where
+        out = cls(**build_sections(cls.SECTIONS, data, where))
+        out.check(where)
+        return out
+
+    def replace(self, **sections: dict[str, Any]) -> Any:
+        """A validated copy with some fields changed: ``cfg.replace(mushroom={"cap_lateral_friction": 1})``."""
+        return type(self).from_dict(replaced_sections(self, self.SECTIONS, sections, self.WHERE))
+
+    def check(self, where: str) -> None:
+        """Cross-field rules (none by default)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -226,6 +253,161 @@ class MujocoConfig:
                "2 ms (stresses within 10% of S_y, the cap within 0.5 mm); 10 ms does not", 0.0, 0.1, lo_open=False)
 
 
+# ----------------------------------------------------------------------------- perception
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole intrinsics of the depth stream; defaults: a RealSense D435 at 848 x 480 (its
+    recommended depth mode, ~90 deg horizontal field of view). A D405 is the same model with
+    ``baseline_m = 0.018`` (see ``D405``)."""
+
+    width_px: int = _field(848, "image width (px)", 0, 8192)
+    height_px: int = _field(480, "image height (px)", 0, 8192)
+    fx_px: float = _field(425.0, "focal length along x (px)", 0.0, 1e5)
+    fy_px: float = _field(425.0, "focal length along y (px)", 0.0, 1e5)
+    cx_px: float = _field(423.5, "principal point x, OpenCV convention: pixel centres at integers (px)",
+                          -1e4, 1e4)
+    cy_px: float = _field(239.5, "principal point y (px)", -1e4, 1e4)
+    near_m: float = _field(0.05, "renderer near clipping plane (m)", 0.0, 10.0)
+    far_m: float = _field(2.0, "renderer far clipping plane (m)", 0.0, 100.0)
+    min_depth_m: float = _field(0.1, "nearest valid depth; closer pixels read 0 (invalid) (m)", 0.0, 10.0,
+                                lo_open=False)
+    max_depth_m: float = _field(1.0, "farthest valid depth; farther pixels read 0 (invalid) (m)", 0.0, 100.0)
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Depth noise of an active stereo camera (RealSense D4xx). ``model = "none"`` switches it off.
+
+    Stereo depth error grows with the square of depth: ``sigma_z = z^2 * sigma_d / (f * b)``
+    (disparity ``d = f b / z``, so ``dz = z^2 / (f b) dd``), with ``sigma_d`` the sub-pixel disparity
+    noise (D4xx: ~0.08 px RMS), ``f`` the focal length in px and ``b`` the stereo baseline.
+    """
+
+    model: str = _field("stereo", "noise model", choices=("stereo", "none"))
+    baseline_m: float = _field(0.050, "stereo baseline b (D435: 0.050, D405: 0.018) (m)", 0.0, 1.0)
+    subpixel_px: float = _field(0.08, "RMS sub-pixel disparity noise sigma_d (px)", 0.0, 10.0, lo_open=False)
+    depth_unit_m: float = _field(0.001, "depth quantisation step, the Z16 depth unit; 0: none (m)", 0.0, 0.1,
+                                 lo_open=False)
+    edge_threshold_m: float = _field(0.008, "depth jump to a neighbour that marks a discontinuity (m)", 0.0, 1.0)
+    edge_width_px: int = _field(1, "pixels either side of a discontinuity that may drop out (px)", 0, 20,
+                                lo_open=False)
+    edge_dropout: float = _field(0.6, "probability that a pixel at a discontinuity reads invalid", 0.0, 1.0,
+                                 lo_open=False)
+    missing_rate: float = _field(0.01, "probability that any other pixel reads invalid", 0.0, 1.0, lo_open=False)
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """Camera poses on an arc over the bed (VGN: 6 views at 30 deg from vertical) and how well the
+    robot knows them."""
+
+    views: int = _field(6, "number of camera poses N", 0, 100)
+    radius_m: float = _field(0.45, "distance from the camera to the bed centre (m)", 0.0, 5.0)
+    polar_deg: float = _field(30.0, "angle of the viewing direction from vertical (deg)", 0.0, 80.0,
+                              lo_open=False)
+    arc_deg: float = _field(360.0, "azimuth span of the arc; 360: evenly round the bed (deg)", 0.0, 360.0,
+                            lo_open=False)
+    target_height_m: float = _field(0.03, "height above the casing the cameras look at (m)", -1.0, 1.0)
+    pose_sigma_m: float = _field(0.001, "per-view camera position error, std per axis (m)", 0.0, 0.1,
+                                 lo_open=False)
+    pose_sigma_deg: float = _field(0.1, "per-view camera orientation error, std per axis (deg)", 0.0, 10.0,
+                                   lo_open=False)
+    icp: str = _field("point-to-plane", "ICP refinement of the poses before fusion",
+                      choices=("point-to-plane", "point-to-point", "off"))
+    icp_voxel_m: float = _field(0.003, "voxel size of the clouds ICP registers (m)", 0.0, 0.05)
+    icp_max_distance_m: float = _field(0.008, "largest correspondence distance in ICP (m)", 0.0, 0.1)
+    icp_iterations: int = _field(40, "ICP iterations per view and pass", 0, 1000)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """TSDF integration (Open3D): VGN's grid and a finer one for the point cloud."""
+
+    vgn_size_m: float = _field(0.30, "edge of VGN's cube (m)", 0.0, 2.0)
+    vgn_resolution: int = _field(40, "voxels along each edge of VGN's grid", 0, 512)
+    vgn_floor_m: float = _field(0.05, "height of the casing above the cube's bottom (VGN: the table at "
+                                      "finger depth) (m)", 0.0, 1.0, lo_open=False)
+    vgn_trunc_voxels: float = _field(4.0, "truncation distance of VGN's grid in voxels", 0.0, 100.0)
+    voxel_m: float = _field(0.0015, "voxel size of the fine TSDF the point cloud comes from (m)", 0.0, 0.05)
+    trunc_voxels: float = _field(4.0, "truncation distance of the fine TSDF in voxels", 0.0, 100.0)
+    min_views: int = _field(2, "fine-TSDF voxels seen by fewer views give no points (capped at the "
+                                 "number of views)", 0, 1000)
+
+
+@dataclass(frozen=True)
+class EstimateConfig:
+    """Mushroom pose estimation on the fused cloud (casing plane, instances, cap fits)."""
+
+    plane_threshold_m: float = _field(0.003, "RANSAC inlier distance to the casing plane (m)", 0.0, 0.1)
+    min_height_m: float = _field(0.012, "points lower than this above the casing are dropped (m)", 0.0, 0.2,
+                                 lo_open=False)
+    grid_m: float = _field(0.001, "cell of the height map that splits instances (m)", 0.0, 0.01)
+    peak_radius_m: float = _field(0.012, "two cap tops are at least this far apart (m)", 0.0, 0.1)
+    peak_prominence_m: float = _field(0.004, "a cap top rises at least this above the saddle to a "
+                                             "higher neighbour (m)", 0.0, 0.1, lo_open=False)
+    min_cap_diameter_m: float = _field(0.015, "smaller fitted caps are rejected (m)", 0.0, 0.5, lo_open=False)
+    max_cap_diameter_m: float = _field(0.09, "larger fitted caps are rejected (m)", 0.0, 0.5)
+    min_points: int = _field(60, "a cap needs at least this many points (a 20 mm cap gives ~150 at 1.5 mm)", 0,
+                             10**7, lo_open=False)
+    fit_max_points: int = _field(1000, "a cap fit uses a seeded subsample of at most this many points", 20, 10**6)
+    min_score: float = _field(0.3, "detections below this confidence are dropped", 0.0, 1.0, lo_open=False)
+    fit_loss_m: float = _field(0.001, "scale of the robust (Cauchy) loss in the cap fit (m)", 0.0, 0.1)
+    tilt_prior_deg: float = _field(10.0, "std of the weak prior on a cap's tilt in its fit; 0: none (deg)", 0.0,
+                                   90.0, lo_open=False)
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """``mushroom-harvest detect`` on a user's own data: how a cloud is cleaned and the bed found."""
+
+    voxel_m: float = _field(0.0015, "a point cloud is downsampled to one point per voxel of this edge "
+                                    "(Open3D voxel_down_sample; the fine TSDF's voxel) (m)", 0.0, 0.05)
+    outlier_radius_m: float = _field(0.005, "edge of the cells whose 3 x 3 x 3 block round a point's own is its "
+                                            "neighbourhood (at least 2 voxels) (m)", 0.0, 0.1)
+    outlier_min_neighbours: int = _field(6, "points with fewer other points in their neighbourhood are "
+                                            "outliers; 0: keep all", 0, 1000, lo_open=False)
+    casing_cell_m: float = _field(0.015, "cell of the casing height grid heights are measured from (an uneven "
+                                        "casing); 0: the RANSAC plane (m)", 0.0, 1.0, lo_open=False)
+    casing_band_m: float = _field(0.008, "casing points lie within this of the RANSAC plane (m)", 0.0, 0.1)
+    max_height_m: float = _field(0.15, "points farther above the casing are not the bed (m)", 0.0, 2.0)
+    margin_m: float = _field(0.01, "fused region of a recording beyond the extent of its casing (m)", 0.0, 1.0,
+                             lo_open=False)
+
+
+PERCEPTION_SECTIONS: dict[str, type] = {"camera": CameraConfig, "noise": NoiseConfig, "scan": ScanConfig,
+                              "fusion": FusionConfig, "estimate": EstimateConfig, "detect": DetectConfig}
+
+
+@dataclass(frozen=True)
+class PerceptionConfig(Sectioned):
+    """All perception parameters, the ``perception:`` section of ``Config``; YAML layout
+    ``perception: {camera: {...}, noise: {...}, scan: {...}, fusion: {...}, estimate: {...}, detect: {...}}``."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    estimate: EstimateConfig = field(default_factory=EstimateConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    WHERE: ClassVar[str] = "perception"
+
+    def check(self, where: str = "perception") -> None:
+        """Cross-field rules a single range cannot say."""
+        c = self.camera
+        if c.far_m <= c.near_m:
+            raise ConfigError(f"{where}: camera.far_m = {c.far_m}: must be > near_m = {c.near_m}")
+        if c.max_depth_m <= c.min_depth_m:
+            raise ConfigError(f"{where}: camera.max_depth_m = {c.max_depth_m}: must be > min_depth_m = "
+                              f"{c.min_depth_m}")
+        e = self.estimate
+        if e.max_cap_diameter_m <= e.min_cap_diameter_m:
+            raise ConfigError(f"{where}: estimate.max_cap_diameter_m = {e.max_cap_diameter_m}: must be > "
+                              f"min_cap_diameter_m = {e.min_cap_diameter_m}")
+
+
+# ----------------------------------------------------------------------------- the loop
+
 @dataclass(frozen=True)
 class HarvestConfig:
     """The harvesting loop (Algorithm 1): the "real world" cell, the arm's motions and the loop's rules.
@@ -271,16 +453,15 @@ class HarvestConfig:
     max_picks: int = _field(40, "attempt limit of the whole loop", 0, 10000)
     disturbed_mm: float = _field(2.0, "a neighbour whose apex moved more than this was disturbed (mm)", 0.0, 100.0)
     detector: str = _field("analytic", "grasp detector", choices=("analytic", "vgn"))
-    scan_views: int = _field(6, "camera poses per scan", 0, 100)
 
 
 _SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,
                               "cost": CostConfig, "mppi": MppiConfig, "mujoco": MujocoConfig,
-                              "harvest": HarvestConfig}
+                              "perception": PerceptionConfig, "harvest": HarvestConfig}
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(Sectioned):
     """The whole configuration; every section optional in a file."""
 
     mushroom: MushroomConfig = field(default_factory=MushroomConfig)
@@ -289,27 +470,21 @@ class Config:
     cost: CostConfig = field(default_factory=CostConfig)
     mppi: MppiConfig = field(default_factory=MppiConfig)
     mujoco: MujocoConfig = field(default_factory=MujocoConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     harvest: HarvestConfig = field(default_factory=HarvestConfig)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, where: str = "config") -> Config:
-        """Build a validated configuration; raise ConfigError (one line) on the first problem."""
-        cfg = cls(**build_sections(_SECTIONS, data, where))
-        ratio = cfg.sim.control_dt_s / cfg.sim.physics_dt_s
+    def check(self, where: str = "config") -> None:
+        ratio = self.sim.control_dt_s / self.sim.physics_dt_s
         if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
-            raise ConfigError(f"{where}: sim.control_dt_s = {cfg.sim.control_dt_s}: must be a whole multiple of "
-                              f"sim.physics_dt_s = {cfg.sim.physics_dt_s}")
-        for key, roll in (("mppi.rollout_physics_dt_s", cfg.mppi.rollout_physics_dt_s),
-                          ("mujoco.rollout_physics_dt_s", cfg.mujoco.rollout_physics_dt_s)):
-            _check_rollout_step(cfg, key, roll, where)
-        return cfg
+            raise ConfigError(f"{where}: sim.control_dt_s = {self.sim.control_dt_s}: must be a whole multiple of "
+                              f"sim.physics_dt_s = {self.sim.physics_dt_s}")
+        for key, roll in (("mppi.rollout_physics_dt_s", self.mppi.rollout_physics_dt_s),
+                          ("mujoco.rollout_physics_dt_s", self.mujoco.rollout_physics_dt_s)):
+            _check_rollout_step(self, key, roll, where)
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
-    def replace(self, **sections: dict[str, Any]) -> Config:
-        """A copy with some fields changed, validated: ``cfg.replace(mushroom={"cap_lateral_friction": 1})``."""
-        return Config.from_dict(replaced_sections(self, _SECTIONS, sections, "config"))
+Config.SECTIONS = _SECTIONS
+PerceptionConfig.SECTIONS = PERCEPTION_SECTIONS
 
 
 def _check_rollout_step(cfg: Config, key: str, roll: float, where: str) -> None:
@@ -334,7 +509,9 @@ def build_sections(sections: dict[str, type], data: Any, where: str) -> dict[str
     for name, value in data.items():
         if name not in sections:
             raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(sections)})")
-        out[name] = build_section(sections[name], value, f"{where}: {name}")
+        cls = sections[name]
+        nested = getattr(cls, "from_dict", None)   # a section of sections (perception)
+        out[name] = nested(value, where=f"{where}: {name}") if nested else build_section(cls, value, f"{where}: {name}")
     return out
 
 
@@ -345,7 +522,11 @@ def replaced_sections(obj: Any, sections: dict[str, type], changes: dict[str, di
     for name, values in changes.items():
         if name not in sections:
             raise ConfigError(f"{where}: unknown section '{name}' (allowed: {', '.join(sections)})")
-        data[name].update(values)
+        for key, value in values.items():   # a section of sections merges one level down
+            if isinstance(value, dict) and isinstance(data[name].get(key), dict):
+                data[name][key].update(value)
+            else:
+                data[name][key] = value
     return data
 
 
@@ -434,9 +615,16 @@ def save_config(cfg: Config, path: str | Path) -> None:
 
 def describe() -> str:
     """Every key with its default, range and meaning, for ``mushroom-harvest config show``."""
-    lines = []
-    for name, cls in _SECTIONS.items():
-        lines.append(f"{name}:")
+    lines: list[str] = []
+
+    def section(name: str, cls: type, indent: str) -> None:
+        lines.append(f"{indent}{name}:")
         for f in fields(cls):
-            lines.append(f"  {f.name}: {f.default!r:<12} # {f.metadata['doc']} [{_range_text(f.metadata)}]")
+            if "doc" not in f.metadata:   # a section of sections
+                section(f.name, PERCEPTION_SECTIONS[f.name], indent + "  ")
+                continue
+            lines.append(f"{indent}  {f.name}: {f.default!r:<12} # {f.metadata['doc']} [{_range_text(f.metadata)}]")
+
+    for name, cls in _SECTIONS.items():
+        section(name, cls, "")
     return "\n".join(lines)

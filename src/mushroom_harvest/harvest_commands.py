@@ -156,7 +156,7 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
             echo(summary, folder)
     agg = aggregate(per_bed)
     agg.update({"beds": beds, "seed": seed, "singles": singles, "samples": cfg.mppi.samples,
-                "horizon": cfg.mppi.horizon, "detector": cfg.harvest.detector})
+                "horizon": cfg.mppi.horizon, "detector": cfg.harvest.detector, "engine": cfg.mppi.engine})
     write_json(root / "eval.json", agg)
     plot_eval(per_bed, root / "eval.png")
     return agg

@@ -1,13 +1,16 @@
 """Algorithm 1 of the paper: the harvesting loop, stage by stage.
 
     while mushrooms are detected:                                   harvest()
-        depth images, point cloud, TSDF, poses <- scan              perception.perceive      (l. 2-4)
-        grasp candidates <- grasp detector on the TSDF              grasping detector        (l. 5)
-        target <- best grasp matched to the nearest mushroom        grasping.select_target   (l. 6)
-        master sim <- scene from the estimates (Real2Sim)           real2sim                 (l. 7)
-        waypoints <- MPPI uprooting plan in the master              planning.plan_uprooting  (l. 8)
-        trajectory <- IK + RRT-Connect                              motion.pick_segments     (l. 9)
-        execute in the "real world"                                 robot.RealWorld          (l. 10)
+        depth images, point cloud, TSDF, poses <- scan              HarvestLoop.perceive     (l. 2-4)
+        grasp candidates <- grasp detector on the TSDF              HarvestLoop.choose       (l. 5)
+        target <- best grasp matched to the nearest mushroom          (grasping.select_target) (l. 6)
+        master sim <- scene from the estimates (Real2Sim)           HarvestLoop.plan         (l. 7)
+        waypoints <- MPPI uprooting plan in the master                (planning.plan_uprooting) (l. 8)
+        trajectory <- IK + RRT-Connect                                (motion.pick_segments)  (l. 9)
+        execute in the "real world"                                 HarvestLoop.execute      (l. 10)
+        judge the pick (ground truth, never used to plan)           HarvestLoop.judge
+
+``RunRecorder`` owns the run folder's files (each pick's scan, grasps, plan and outcome).
 
 The robot knows only what it perceives. Its bookkeeping of attempts is by place: a detection
 within ``SAME_PLACE_M`` (in x, y) of an earlier target is the same mushroom. Rule for failures: a
@@ -35,10 +38,14 @@ import numpy as np
 
 from .config import Config, ConfigError
 from .scene import Scene
+from .task import grasp_opening_m, grip_command_N, grip_point
 
 SAME_PLACE_M = 0.015
 TRUTH_MATCH_M = 0.03
 VIDEO_PERIOD_S = 0.1
+#: The video's camera: (look-at point (m), distance (m), yaw, pitch (deg)); the bed, the Panda beside it
+#: (``harvest.arm_base_x_m`` = -0.55) and the bin (``drop_x_m``, ``drop_y_m``) all in one frame.
+VIDEO_VIEW = ((-0.2, 0.0, 0.22), 1.35, 50.0, -28.0)
 
 
 @dataclass
@@ -126,191 +133,291 @@ def _same_place(a: np.ndarray, b: np.ndarray) -> bool:
 def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, video: bool = False,
             progress: Progress | None = None, workers: int | None = None) -> HarvestResult:
     """Run Algorithm 1 on ``scene`` (its materials perturbed to the true ones) until done."""
-    from .grasping import make_detector, select_target
-    from .motion.pick import UprootPlan, grasp_yaw, pick_segments
-    from .motion.rrt import seed_ompl
-    from .perception import PerceptionConfig
-    from .perception.camera import SimulatedDepthCamera
-    from .perception.commands import perceive
-    from .planning.planner import plan_uprooting
-    from .planning.uproot import grasp_opening_m, grip_command_N, grip_point
-    from .real2sim import hand_yaw, scene_from_detections
-    from .robot.world import ExecutionLog, RealWorld, perturb_materials
-    from .sim.arm import ArmModel, UnreachableError
-    from .sim.render import OrbitCamera
-
     wall0 = time.perf_counter()
-    h = cfg.harvest
-    note = progress or (lambda _msg: None)
-    truth = perturb_materials(scene, cfg, seed)
-    pcfg = PerceptionConfig()
-    detector = make_detector(h.detector, cfg=cfg)
-    seed_ompl(seed)
-    picks: list[Pick] = []
-    tried: list[tuple[np.ndarray, int]] = []    # (place, attempts)
-    held_at: dict[int, int] = {}                 # place index -> picks there whose root held
-    frames: list[np.ndarray] = []
-    n_workers = cfg.mppi.workers if workers is None else workers
     end_reason = "attempt limit reached"
-    camera_view = OrbitCamera((-0.2, 0.0, 0.22), distance=1.35, yaw_deg=50.0, pitch_deg=-28.0, width=480, height=360)
-    with RealWorld(truth, cfg) as world:
-        camera = SimulatedDepthCamera(world.sim, pcfg, seed=np.random.SeedSequence([seed, 11]))
-        last_frame = [-1.0]
-
-        def frame() -> None:
-            if video and world.sim.time_s - last_frame[0] >= VIDEO_PERIOD_S - 1e-9:
-                frames.append(camera_view.rgb(world.world))
-                last_frame[0] = world.sim.time_s
-
-        frame()
-        while len(picks) < h.max_picks:
-            k = len(picks)
-            # lines 2-4: scan, fuse, estimate
-            note(f"pick {k + 1}: scanning")
-            t0 = time.perf_counter()
-            scan = perceive(camera, scene.bed, pcfg, seed=seed * 1000 + k, views=h.scan_views)
-            t_scan = time.perf_counter() - t0
-            keep = [i for i, d in enumerate(scan.detections)
-                    if not any(_same_place(d.apex, place) and n >= h.max_attempts for place, n in tried)]
+    with HarvestLoop(scene, cfg, seed, RunRecorder(out), progress, workers, video) as loop:
+        while len(loop.picks) < cfg.harvest.max_picks:
+            scan, keep, t_scan = loop.perceive()                      # lines 2-4: scan, fuse, estimate
             if not keep:
                 end_reason = "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
                 break
-            dets = [scan.detections[i] for i in keep]
-            pick = Pick(index=k, detections=len(dets))
-            picks.append(pick)
-            pick.times_s["scan"] = t_scan
-            if out is not None:
-                pick.files.update(_write_scan(out / f"pick_{k + 1:02d}", scan, dets))
-            # lines 5-6: grasps, target
-            t0 = time.perf_counter()
-            grasps = detector.detect(scan.fusion, dets)
-            selection = select_target(grasps, dets)
-            pick.times_s["grasp"] = time.perf_counter() - t0
-            if selection is None:
-                pick.status, pick.reason = "no grasp", "no grasp candidate matched a detected mushroom"
-                picks.pop()
+            pick = loop.start_pick(scan, keep, t_scan)
+            choice = loop.choose(pick, scan, keep)                    # lines 5-6: grasps, target
+            if choice is None:
                 end_reason = "no grasp found for the remaining mushrooms"
                 break
-            target = dets[selection.mushroom_index]
-            pick.target_detection = keep[selection.mushroom_index]
-            pick.grasp = selection.grasp.to_dict()
-            pick.selection = selection.to_dict()
-            place = next((i for i, (p, _) in enumerate(tried) if _same_place(p, target.apex)), None)
-            if place is None:
-                place = len(tried)
-                tried.append((np.asarray(target.apex), 1))
-            else:
-                tried[place] = (tried[place][0], tried[place][1] + 1)
-            held = held_at.get(place, 0)
-            pick.true_id = _truth_of(world, target.apex)
-            if out is not None:
-                pick.files.update(_write_grasps(out / f"pick_{k + 1:02d}", scan, dets, grasps, selection))
-            # line 7: Real2Sim, with the yaw the arm can take nearest the grasp's (motion.pick.grasp_yaw)
-            yaw = hand_yaw(selection.grasp.orientation)
-            master = scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw)
-            spec = master.mushrooms[selection.mushroom_index]
-            # one model of the perceived cell for the yaw and the motion (the target's yaw about its
-            # own axis does not change its collision cylinder)
-            with ArmModel(cfg, world.base, scene.bed, master.mushrooms) as model:
-                try:
-                    yaw = grasp_yaw(model, grip_point(spec), yaw, world.arm.q(), grasp_opening_m(spec), spec.id,
-                                    h.approach_height_m)
-                except UnreachableError as exc:
-                    pick.status, pick.reason = "unreachable", str(exc)
-                    continue
-                master = fragile_neighbours(scene_from_detections(dets, scene.bed, selection.mushroom_index, yaw),
-                                            selection.mushroom_index, cfg)
-                target_spec = master.mushrooms[selection.mushroom_index]
-                # line 8: MPPI
-                note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
-                t0 = time.perf_counter()
-                try:
-                    plan = plan_uprooting(master, selection.mushroom_index, planning_config(cfg, held),
-                                          seed=seed * 1000 + k, workers=n_workers)
-                except ConfigError as exc:
-                    pick.times_s["plan"] = time.perf_counter() - t0
-                    pick.status, pick.reason = "plan failed", str(exc)
-                    continue
-                pick.times_s["plan"] = time.perf_counter() - t0
-                pick.plan = {k2: v for k2, v in plan.to_json().items() if k2 != "timing_s"}
-                if out is not None:
-                    from .planning.commands import write_plan
+            motion = loop.plan(pick, choice)                          # lines 7-9: Real2Sim, MPPI, arm
+            if motion is None:
+                continue
+            loop.execute(pick, choice, motion)                        # line 10, then judge
+        return loop.result(end_reason, time.perf_counter() - wall0)
 
-                    write_plan(plan, out / f"pick_{k + 1:02d}", video=False)
-                    pick.files["plan"] = f"pick_{k + 1:02d}/plan.png"
-                if not plan.detached:
-                    pick.status, pick.reason = "plan failed", "the plan did not detach the mushroom in the master"
-                    continue
-                # line 9: IK + RRT-Connect
-                note(f"pick {k + 1}: arm motion")
-                t0 = time.perf_counter()
-                uproot = UprootPlan(
-                    waypoints=plan.waypoints, grip_t_s=np.asarray(plan.log.t_s[:-1]),
-                    grip_N=grip_command_N(np.asarray(plan.log.actions)[:, 6], cfg),
-                    opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
-                    duration_s=float(plan.log.t_s[-1]))
-                try:
-                    segments = pick_segments(model, world.arm.q(), uproot, target_spec, cfg,
-                                             [s for s in master.mushrooms if s.id != selection.mushroom_index])
-                except UnreachableError as exc:
-                    pick.times_s["motion"] = time.perf_counter() - t0
-                    pick.status, pick.reason = "unreachable", str(exc)
-                    continue
-            pick.times_s["motion"] = time.perf_counter() - t0
-            # line 10: execute in the real world
-            note(f"pick {k + 1}: executing")
+
+@dataclass
+class Choice:
+    """What the robot chose on this pass: the detections left, the grasp and target, the place."""
+
+    dets: list[Any]
+    selection: Any
+    place: int                 # index of the target's place in the loop's attempt record
+    held: int                  # earlier picks at this place whose root held
+
+
+@dataclass
+class Motion:
+    """What was planned for a pick: the MPPI plan, its uproot for the arm, the arm's segments."""
+
+    plan: Any
+    uproot: Any
+    segments: list[Any]
+    target_spec: Any
+
+
+class RunRecorder:
+    """Owns the run folder: every file a pick writes (scan, grasps, plan, outcome) goes through
+    here, into ``out/pick_NN/``, and is listed in the pick's ``files``; ``out`` None writes nothing."""
+
+    def __init__(self, out: Path | None) -> None:
+        self.out = out
+
+    def _folder(self, pick: Pick) -> Path:
+        assert self.out is not None
+        return self.out / f"pick_{pick.index + 1:02d}"
+
+    def scan(self, pick: Pick, scan: Any, dets: list[Any]) -> None:
+        if self.out is not None:
+            pick.files.update(_write_scan(self._folder(pick), scan, dets))
+
+    def grasps(self, pick: Pick, scan: Any, dets: list[Any], grasps: list[Any], selection: Any) -> None:
+        if self.out is not None:
+            pick.files.update(_write_grasps(self._folder(pick), scan, dets, grasps, selection))
+
+    def plan(self, pick: Pick, plan: Any) -> None:
+        if self.out is not None:
+            from .report.plots import write_plan
+
+            write_plan(plan, self._folder(pick), video=False)
+            pick.files["plan"] = f"{self._folder(pick).name}/plan.png"
+
+    def outcome(self, pick: Pick, log: Any, marks: list[tuple[str, float]], uproot: Any, f_safe_N: float) -> None:
+        if self.out is not None and log.grip_trace:
+            from .report.harvest import plot_pick
+
+            folder = self._folder(pick)
+            plot_pick(log.grip_trace, marks, uproot, pick.uproot_stretch, f_safe_N, pick.status,
+                      folder / "outcome.png")
+            pick.files["outcome"] = f"{folder.name}/outcome.png"
+
+
+class HarvestLoop:
+    """The harvesting loop's state and its steps (perceive, choose, plan, execute, judge): the
+    real world, the camera, the grasp detector, the record of attempts by place, the picks."""
+
+    def __init__(self, scene: Scene, cfg: Config, seed: int, recorder: RunRecorder, progress: Progress | None,
+                 workers: int | None, video: bool) -> None:
+        from .grasping import make_detector
+        from .motion.rrt import seed_ompl
+        from .robot.world import RealWorld, perturb_materials
+
+        self.scene, self.cfg, self.seed, self.recorder, self.video = scene, cfg, seed, recorder, video
+        self.note = progress or (lambda _msg: None)
+        self.truth = perturb_materials(scene, cfg, seed)
+        self.detector = make_detector(cfg.harvest.detector, cfg=cfg)
+        seed_ompl(seed)
+        self.picks: list[Pick] = []
+        self.tried: list[tuple[np.ndarray, int]] = []   # (place, attempts)
+        self.held_at: dict[int, int] = {}                # place index -> picks there whose root held
+        self.frames: list[np.ndarray] = []
+        self.workers = cfg.mppi.workers if workers is None else workers
+        self.world = RealWorld(self.truth, cfg)
+        self._last_frame = -1.0
+
+    def __enter__(self) -> HarvestLoop:
+        from .perception.camera import SimulatedDepthCamera
+        from .sim.render import OrbitCamera
+
+        self.camera = SimulatedDepthCamera(self.world.sim, self.cfg.perception,
+                                           seed=np.random.SeedSequence([self.seed, 11]))
+        self.view = OrbitCamera(*VIDEO_VIEW, width=480, height=360)
+        self.frame()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.world.close()
+
+    def frame(self) -> None:
+        """A video frame of the real world, every ``VIDEO_PERIOD_S`` of its time."""
+        if self.video and self.world.sim.time_s - self._last_frame >= VIDEO_PERIOD_S - 1e-9:
+            self.frames.append(self.view.rgb(self.world.world))
+            self._last_frame = self.world.sim.time_s
+
+    # -- Algorithm 1 lines 2-4
+    def perceive(self) -> tuple[Any, list[int], float]:
+        """Scan, fuse and estimate; the detections not at a place that has used its attempts."""
+        from .perception.perceive import perceive
+
+        k, h = len(self.picks), self.cfg.harvest
+        self.note(f"pick {k + 1}: scanning")
+        t0 = time.perf_counter()
+        scan = perceive(self.camera, self.scene.bed, self.cfg.perception, seed=self.seed * 1000 + k,
+                        views=self.cfg.perception.scan.views)
+        keep = [i for i, d in enumerate(scan.detections)
+                if not any(_same_place(d.apex, place) and n >= h.max_attempts for place, n in self.tried)]
+        return scan, keep, time.perf_counter() - t0
+
+    def start_pick(self, scan: Any, keep: list[int], t_scan: float) -> Pick:
+        pick = Pick(index=len(self.picks), detections=len(keep))
+        self.picks.append(pick)
+        pick.times_s["scan"] = t_scan
+        self.recorder.scan(pick, scan, [scan.detections[i] for i in keep])
+        return pick
+
+    # -- lines 5-6
+    def choose(self, pick: Pick, scan: Any, keep: list[int]) -> Choice | None:
+        """Grasps on the fused bed, the target matched to them; the attempt counted at its place."""
+        from .grasping import select_target
+
+        dets = [scan.detections[i] for i in keep]
+        t0 = time.perf_counter()
+        grasps = self.detector.detect(scan.fusion, dets)
+        selection = select_target(grasps, dets)
+        pick.times_s["grasp"] = time.perf_counter() - t0
+        if selection is None:
+            pick.status, pick.reason = "no grasp", "no grasp candidate matched a detected mushroom"
+            self.picks.pop()
+            return None
+        target = dets[selection.mushroom_index]
+        pick.target_detection = keep[selection.mushroom_index]
+        pick.grasp = selection.grasp.to_dict()
+        pick.selection = selection.to_dict()
+        place = next((i for i, (p, _) in enumerate(self.tried) if _same_place(p, target.apex)), None)
+        if place is None:
+            place = len(self.tried)
+            self.tried.append((np.asarray(target.apex), 1))
+        else:
+            self.tried[place] = (self.tried[place][0], self.tried[place][1] + 1)
+        pick.true_id = _truth_of(self.world, target.apex)
+        self.recorder.grasps(pick, scan, dets, grasps, selection)
+        return Choice(dets, selection, place, self.held_at.get(place, 0))
+
+    # -- lines 7-9
+    def plan(self, pick: Pick, choice: Choice) -> Motion | None:
+        """Real2Sim, MPPI in the master, IK and RRT-Connect for the arm; None (and the pick's
+        status) where a step fails."""
+        from .motion.pick import UprootPlan, grasp_yaw, pick_segments
+        from .planning.planner import plan_uprooting
+        from .real2sim import hand_yaw, scene_from_detections
+        from .sim.arm import ArmModel, UnreachableError
+
+        cfg, h, k, world = self.cfg, self.cfg.harvest, pick.index, self.world
+        index = choice.selection.mushroom_index
+        # Real2Sim, with the yaw the arm can take nearest the grasp's (motion.pick.grasp_yaw)
+        yaw = hand_yaw(choice.selection.grasp.orientation)
+        master = scene_from_detections(choice.dets, self.scene.bed, index, yaw)
+        spec = master.mushrooms[index]
+        # one model of the perceived cell for the yaw and the motion (the target's yaw about its
+        # own axis does not change its collision cylinder)
+        with ArmModel(cfg, world.base, self.scene.bed, master.mushrooms) as model:
+            try:
+                yaw = grasp_yaw(model, grip_point(spec), yaw, world.arm.q(), grasp_opening_m(spec), spec.id,
+                                h.approach_height_m)
+            except UnreachableError as exc:
+                pick.status, pick.reason = "unreachable", str(exc)
+                return None
+            master = fragile_neighbours(scene_from_detections(choice.dets, self.scene.bed, index, yaw), index, cfg)
+            target_spec = master.mushrooms[index]
+            self.note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
             t0 = time.perf_counter()
-            log = ExecutionLog()
-            attached_before = {m.spec.id: m.attached for m in world.sim.mushrooms}
-            marks: list[tuple[str, float]] = []
-            for seg in segments:
-                marks.append((seg.name, world.sim.time_s))
-                if seg.open_to_m is not None:
-                    world.gripper.open(seg.open_to_m)
-                world.run(seg.t, seg.q, seg.qd, seg.grip_N, log, frame, watch=pick.true_id)
-                if seg.hold_s > 0:
-                    world.settle(seg.hold_s, log, frame)
-            pick.times_s["execute_wall"] = time.perf_counter() - t0
-            pick.segments_s = {seg.name: round(seg.duration_s, 3) for seg in segments}
-            pick.uproot_stretch = next((seg.notes.get("time_stretch", 1.0) for seg in segments
-                                        if seg.name == "uproot"), 1.0)
-            if pick.true_id is not None:
-                fail = world.sim.failures[world.sim.mushrooms.index(world.sim.mushroom(pick.true_id))]
-                if fail is not None and attached_before.get(pick.true_id, False):   # not a loose one's old failure
-                    pick.real_detach_s = round(fail.time_s - dict(marks)["uproot"], 4)
-            pick.robot_s = log.sim_s
-            _judge(world, pick, log, attached_before, cfg)
-            if pick.status == "not detached":   # seen by a real robot too: the cap did not come up
-                held_at[place] = held + 1
-            for i in pick.collateral_detached:
-                when = log.detach_time_s.get(i, 0.0)
-                pick.collateral_during[i] = next((name for name, t in reversed(marks) if t <= when), "?")
-            if out is not None and log.grip_trace:
-                from .report.harvest import plot_pick
+            try:
+                plan = plan_uprooting(master, index, planning_config(cfg, choice.held), seed=self.seed * 1000 + k,
+                                      workers=self.workers)
+            except ConfigError as exc:
+                pick.times_s["plan"] = time.perf_counter() - t0
+                pick.status, pick.reason = "plan failed", str(exc)
+                return None
+            pick.times_s["plan"] = time.perf_counter() - t0
+            pick.plan = {k2: v for k2, v in plan.to_json().items() if k2 != "timing_s"}
+            self.recorder.plan(pick, plan)
+            if not plan.detached:
+                pick.status, pick.reason = "plan failed", "the plan did not detach the mushroom in the master"
+                return None
+            self.note(f"pick {k + 1}: arm motion")
+            t0 = time.perf_counter()
+            uproot = UprootPlan(
+                waypoints=plan.waypoints, grip_t_s=np.asarray(plan.log.t_s[:-1]),
+                grip_N=grip_command_N(np.asarray(plan.log.actions)[:, 6], cfg),
+                opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
+                duration_s=float(plan.log.t_s[-1]))
+            try:
+                segments = pick_segments(model, world.arm.q(), uproot, target_spec, cfg,
+                                         [s for s in master.mushrooms if s.id != index])
+            except UnreachableError as exc:
+                pick.times_s["motion"] = time.perf_counter() - t0
+                pick.status, pick.reason = "unreachable", str(exc)
+                return None
+        pick.times_s["motion"] = time.perf_counter() - t0
+        return Motion(plan, uproot, segments, target_spec)
 
-                folder = out / f"pick_{k + 1:02d}"
-                plot_pick(log.grip_trace, marks, uproot, pick.uproot_stretch, cfg.gripper.f_safe_N, pick.status,
-                          folder / "outcome.png")
-                pick.files["outcome"] = f"{folder.name}/outcome.png"
-            note(f"pick {k + 1}: {pick.status}")
-        # the run's verdict, per true mushroom
-        mushrooms = []
-        f_safe = cfg.gripper.f_safe_N
+    # -- line 10, and the judge
+    def execute(self, pick: Pick, choice: Choice, motion: Motion) -> None:
+        """Run the segments in the real world, then judge the pick from its ground truth."""
+        from .robot.world import ExecutionLog
+
+        world = self.world
+        self.note(f"pick {pick.index + 1}: executing")
+        t0 = time.perf_counter()
+        log = ExecutionLog()
+        attached_before = {m.spec.id: m.attached for m in world.sim.mushrooms}
+        marks: list[tuple[str, float]] = []
+        for seg in motion.segments:
+            marks.append((seg.name, world.sim.time_s))
+            if seg.open_to_m is not None:
+                world.gripper.open(seg.open_to_m)
+            world.run(seg.t, seg.q, seg.qd, seg.grip_N, log, self.frame, watch=pick.true_id)
+            if seg.hold_s > 0:
+                world.settle(seg.hold_s, log, self.frame)
+        pick.times_s["execute_wall"] = time.perf_counter() - t0
+        pick.segments_s = {seg.name: round(seg.duration_s, 3) for seg in motion.segments}
+        pick.uproot_stretch = next((seg.notes.get("time_stretch", 1.0) for seg in motion.segments
+                                    if seg.name == "uproot"), 1.0)
+        self.judge(pick, choice, log, marks, attached_before)
+        self.recorder.outcome(pick, log, marks, motion.uproot, self.cfg.gripper.f_safe_N)
+        self.note(f"pick {pick.index + 1}: {pick.status}")
+
+    def judge(self, pick: Pick, choice: Choice, log: Any, marks: list[tuple[str, float]],
+              attached_before: dict[int, bool]) -> None:
+        """The pick's outcome from the real world's ground truth (judging only, never planning)."""
+        world = self.world
+        if pick.true_id is not None:
+            fail = world.sim.failures[world.sim.mushrooms.index(world.sim.mushroom(pick.true_id))]
+            if fail is not None and attached_before.get(pick.true_id, False):   # not a loose one's old failure
+                pick.real_detach_s = round(fail.time_s - dict(marks)["uproot"], 4)
+        pick.robot_s = log.sim_s
+        _judge(world, pick, log, attached_before, self.cfg)
+        if pick.status == "not detached":   # seen by a real robot too: the cap did not come up
+            self.held_at[choice.place] = choice.held + 1
+        for i in pick.collateral_detached:
+            when = log.detach_time_s.get(i, 0.0)
+            pick.collateral_during[i] = next((name for name, t in reversed(marks) if t <= when), "?")
+
+    def result(self, end_reason: str, wall_s: float) -> HarvestResult:
+        """The run's verdict, per true mushroom."""
+        f_safe = self.cfg.gripper.f_safe_N
         peak: dict[int, float] = {}
-        for p in picks:
+        for p in self.picks:
             for mid, f in p.grip_peaks_N.items():
                 peak[mid] = max(peak.get(mid, 0.0), f)
-        torn = set().union(*(p.collateral_detached for p in picks))
-        for spec in truth.mushrooms:
+        torn = set().union(*(p.collateral_detached for p in self.picks))
+        mushrooms = []
+        for spec in self.truth.mushrooms:
             f = peak.get(spec.id, 0.0)
-            mushrooms.append({"id": spec.id, "harvested": world.in_bin(spec.id), "peak_grip_force_N": round(f, 4),
-                              "bruised": bool(f > f_safe),
-                              "attempts": sum(1 for p in picks if p.true_id == spec.id),
+            mushrooms.append({"id": spec.id, "harvested": self.world.in_bin(spec.id),
+                              "peak_grip_force_N": round(f, 4), "bruised": bool(f > f_safe),
+                              "attempts": sum(1 for p in self.picks if p.true_id == spec.id),
                               "collateral": spec.id in torn})
-        collateral = len(torn)
-    ok = sum(1 for m in mushrooms if m["harvested"] and not m["bruised"])
-    return HarvestResult(scene, truth, picks, mushrooms, collateral, ok / len(mushrooms) if mushrooms else 0.0,
-                         time.perf_counter() - wall0, end_reason, frames)
+        ok = sum(1 for m in mushrooms if m["harvested"] and not m["bruised"])
+        return HarvestResult(self.scene, self.truth, self.picks, mushrooms, len(torn),
+                             ok / len(mushrooms) if mushrooms else 0.0, wall_s, end_reason, self.frames)
 
 
 def planning_config(cfg: Config, held: int = 0) -> Config:

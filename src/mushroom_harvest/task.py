@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -81,6 +82,10 @@ QUANTITY_NAMES: tuple[str, ...] = (
     "grip_cmd_N",            # the squeeze the fingers are commanded to (their motors' force limit)
 )
 Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
+#: Named slices of the quantity row for its vector parts.
+TCP = slice(Q["tcp_x"], Q["tcp_z"] + 1)          # the TCP, world frame (m)
+CAP = slice(Q["cap_x"], Q["cap_z"] + 1)          # the held point of the cap, world frame (m)
+HAND_QUAT = slice(Q["qx"], Q["qw"] + 1)          # the hand's orientation [x, y, z, w]
 
 
 GRASP_CLEARANCE_M = 0.01   # the hand opens this much wider than the cap before it closes
@@ -137,34 +142,89 @@ def planning_scene(scene: Scene, target_id: int, radius_m: float = 0.06) -> Scen
 # ----------------------------------------------------------------------------- cost
 
 @dataclass(frozen=True)
-class CostTerms:
-    """The picking cost (eq. 4) split into its terms, each (..., T)."""
+class CostContext:
+    """What a cost term needs beside the quantities: the goal, the configuration, the target's S_y."""
 
-    dist: np.ndarray
-    force: np.ndarray
-    stress: np.ndarray
-    neighbour: np.ndarray
+    goal: np.ndarray
+    cfg: Config
+    yield_stress_Pa: float
+
+
+@dataclass(frozen=True)
+class CostTerm:
+    """One term of the picking cost (eq. 4), declared once: its name, the ``cost:`` weights it
+    reads (a weight of 0 switches its share off), its formula, and the function that evaluates it
+    on quantities (..., T, Q) -> (..., T). The total, the planner and the plots are generic over
+    ``COST_TERMS``; a new term is one more entry (README, "Extending")."""
+
+    name: str
+    label: str                     # for plots and reports
+    weights: tuple[str, ...]       # CostConfig fields
+    doc: str
+    fn: Callable[[np.ndarray, CostContext], np.ndarray]
+
+
+def _c_dist(q: np.ndarray, ctx: CostContext) -> np.ndarray:
+    c = ctx.cfg.cost
+    cap = q[..., CAP]
+    return c.w_dist * np.linalg.norm(q[..., TCP] - cap, axis=-1) + c.w_goal * np.linalg.norm(ctx.goal - cap, axis=-1)
+
+
+def _c_force(q: np.ndarray, ctx: CostContext) -> np.ndarray:
+    c = ctx.cfg.cost
+    grip = q[..., Q["grip_N"]]
+    if c.force_measure == "contact_and_command":
+        grip = np.maximum(grip, q[..., Q["grip_cmd_N"]])
+    return np.where(grip > ctx.cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
+
+
+def _c_stress(q: np.ndarray, ctx: CostContext) -> np.ndarray:
+    s_y = ctx.yield_stress_Pa
+    attached = q[..., Q["attached"]] > 0.5
+    return -ctx.cfg.cost.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], s_y), s_y)
+
+
+def _c_neighbour(q: np.ndarray, ctx: CostContext) -> np.ndarray:
+    c = ctx.cfg.cost
+    return (c.w_neighbour * q[..., Q["neighbour_vm_Pa"]] / ctx.yield_stress_Pa
+            + c.w_neighbour_detach * q[..., Q["neighbours_detached"]])
+
+
+#: The picking cost's terms (eq. 4: their sum), in the order the plots show them.
+COST_TERMS: tuple[CostTerm, ...] = (
+    CostTerm("dist", "C_dist (eq. 5)", ("w_dist", "w_goal"),
+             "w_d |p_EE - p_M| + w_Mp |p_G - p_M|: the TCP to the held point of the cap, the cap to its goal", _c_dist),
+    CostTerm("force", "C_force (eq. 6)", ("w_force", "w_grip"),
+             "w_f F above f_safe, w_grip F inside it (F: the measured grip, or the command where larger)", _c_force),
+    CostTerm("stress", "C_stress (eq. 7)", ("w_stress",),
+             "-w_sigma sigma_VM while attached, -w_sigma S_y once detached", _c_stress),
+    CostTerm("neighbour", "C_neigh (neighbours)", ("w_neighbour", "w_neighbour_detach"),
+             "w_n max sigma_VM,n / S_y + w_nd (neighbours torn out); not in the paper", _c_neighbour),
+)
+
+
+class CostTerms:
+    """The picking cost split into its terms (``COST_TERMS``), each (..., T); ``terms.dist`` etc."""
+
+    def __init__(self, values: dict[str, np.ndarray]) -> None:
+        self.values = values
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        values = self.__dict__.get("values", {})
+        if name in values:
+            return values[name]
+        raise AttributeError(name)
 
     @property
     def total(self) -> np.ndarray:
-        return self.dist + self.force + self.stress + self.neighbour
+        parts = list(self.values.values())
+        return np.sum(parts, axis=0) if parts else np.zeros(0)
 
 
 def picking_cost(q: np.ndarray, goal: np.ndarray, cfg: Config, yield_stress_Pa: float) -> CostTerms:
     """Eq. 4-7 on quantities ``q`` (..., T, Q), vectorised over any leading batch axes."""
-    c = cfg.cost
-    tcp, cap = q[..., 0:3], q[..., 3:6]
-    dist = c.w_dist * np.linalg.norm(tcp - cap, axis=-1) + c.w_goal * np.linalg.norm(goal - cap, axis=-1)
-    grip = q[..., Q["grip_N"]]
-    if c.force_measure == "contact_and_command":
-        grip = np.maximum(grip, q[..., Q["grip_cmd_N"]])
-    force = np.where(grip > cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
-    attached = q[..., Q["attached"]] > 0.5
-    stress = -c.w_stress * np.where(attached, np.minimum(q[..., Q["von_mises_Pa"]], yield_stress_Pa),
-                                    yield_stress_Pa)
-    neighbour = (c.w_neighbour * q[..., Q["neighbour_vm_Pa"]] / yield_stress_Pa
-                 + c.w_neighbour_detach * q[..., Q["neighbours_detached"]])
-    return CostTerms(dist, force, stress, neighbour)
+    ctx = CostContext(np.asarray(goal, dtype=float), cfg, float(yield_stress_Pa))
+    return CostTerms({term.name: term.fn(q, ctx) for term in COST_TERMS})
 
 
 # ----------------------------------------------------------------------------- the engines
@@ -208,6 +268,11 @@ class RolloutTimes:
     ipc_s: float = 0.0       # inter-process traffic and waiting
     cost_s: float = 0.0      # cost evaluation
     updates: int = 0
+
+    def split(self) -> dict[str, float]:
+        """The timing split as ``plan.json`` reports it (s)."""
+        return {"rollouts": self.rollout_s, "stepping": self.stepping_s, "failure_handling": self.failure_s,
+                "state_sync": self.sync_s, "inter_process": self.ipc_s, "cost": self.cost_s}
 
 
 @dataclass

@@ -37,7 +37,7 @@ def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int,
     Writes DIR/grasps.json (ranked grasps and the target), DIR/detections.json (the perception's
     detections, which the target's mushroom_index indexes), DIR/target.json (why that target)
     and DIR/grasps.png (the grasps over the point cloud)."""
-    from ..perception.commands import scan_scene
+    from ..perception.perceive import scan_scene
     from .plot import plot_grasps
 
     scene = load_scene(scene_path)

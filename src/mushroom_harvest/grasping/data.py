@@ -139,14 +139,13 @@ def widest_run_middle(success: np.ndarray) -> int | None:
 
 def generate_scene(k: int, root: Path, recipe: DataRecipe, seed: int, cfg: Config) -> dict[str, float]:
     """Make, scan and label scene ``k``; write ``scene_k.npz``. Returns timings and counts."""
-    from ..perception import PerceptionConfig
-    from ..perception.commands import scan_scene
+    from ..perception.perceive import scan_scene
 
     ss = np.random.SeedSequence([seed, k])
     rng = np.random.default_rng(ss)
     scene = make_scene(recipe, rng)
     t0 = time.perf_counter()
-    result = scan_scene(scene, PerceptionConfig(), seed=int(rng.integers(2**31)), views=recipe.views)
+    result = scan_scene(scene, cfg.perception, seed=int(rng.integers(2**31)), views=recipe.views)
     t_scan = time.perf_counter() - t0
     fusion = result.fusion
     pts, nrm = sample_points(fusion.points, fusion.normals, scene.bed.casing_height, recipe.points,

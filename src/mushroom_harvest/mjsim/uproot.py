@@ -44,7 +44,10 @@ from ..hand import TCP_OFFSET_M, top_down
 from ..mushroom.model import RootSection
 from ..scene import Scene
 from ..task import (
+    CAP,
+    HAND_QUAT,
     QUANTITY_NAMES,
+    TCP,
     FailureRecord,
     Q,
     grasp_opening_m,
@@ -339,7 +342,7 @@ class MjUprootSim:
         hand_pos = st[..., self._hand:self._hand + 3]
         hand_wxyz = st[..., self._hand + 3:self._hand + 7]
         hand_xyzw = hand_wxyz[..., [1, 2, 3, 0]]
-        out[..., 0:3] = hand_pos + TCP_OFFSET_M * _z_axis(hand_xyzw)
+        out[..., TCP] = hand_pos + TCP_OFFSET_M * _z_axis(hand_xyzw)
         i = self.index
         b = st[..., self._base[i]]                                             # x y z a b c
         ca, sa, cb, sb = np.cos(b[..., 3]), np.sin(b[..., 3]), np.cos(b[..., 4]), np.sin(b[..., 4])
@@ -347,7 +350,7 @@ class MjUprootSim:
         R = self._base_R[i]
         origin = self._base_pos[i] + b[..., 0:3] @ R.T
         axis = axis_local @ R.T
-        out[..., 3:6] = origin + self._grip_height * axis
+        out[..., CAP] = origin + self._grip_height * axis
         out[..., Q["grip_N"]] = traj.touch[:, ends].sum(axis=-1)
         fs = traj.fail_step[:, i]
         attached = ((fs[:, None] < 0) | (fs[:, None] > ends[None, :])) & self.attached_all[i]
@@ -363,7 +366,7 @@ class MjUprootSim:
         out[..., Q["torsion_Pa"]] = np.where(attached, tors, 0.0)
         out[..., Q["tilt_deg"]] = np.degrees(np.arccos(np.clip(axis_local[..., 2], -1.0, 1.0)))
         out[..., Q["apex_z"]] = (origin + self.spec.stem_height * axis + self.spec.cap_height * axis)[..., 2]
-        out[..., Q["qx"]:Q["qw"] + 1] = hand_xyzw
+        out[..., HAND_QUAT] = hand_xyzw
         others = np.arange(traj.von_mises.shape[2]) != i
         if others.any():
             peak = traj.von_mises[..., others].reshape(k, horizon, n_sub, -1).max(axis=(2, 3))

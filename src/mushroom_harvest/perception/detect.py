@@ -72,7 +72,7 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
-from ..config import ConfigError, read_yaml
+from ..config import ConfigError, load_config, read_yaml
 from ..scene import Bed, Scene, load_scene
 from . import PerceptionConfig
 
@@ -498,15 +498,12 @@ STAGE_NAMES = ("read", "downsample", "bed frame", "icp", "fusion", "estimation",
               help="YAML/JSON 4x4 T_input_truth: the bed file's frame in the input frame (translation in --units)")
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of RANSAC and the fits' subsamples")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
-              help="perception parameters (YAML sections camera, noise, scan, fusion, estimate, detect)")
+              help="configuration file (YAML); its perception: section applies")
 @click.option("--no-plot", is_flag=True, help="skip detections.png")
 def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, truth_path: str | None,
                truth_transform: str | None, seed: int, config_path: str | None, no_plot: bool) -> None:
     """Detect mushrooms in your own point cloud (.ply/.pcd) or depth recording folder."""
-    data = read_yaml(config_path) if config_path else None
-    if data is not None and not isinstance(data, dict):
-        raise ConfigError(f"{config_path}: expected a mapping of perception sections")
-    cfg = PerceptionConfig.from_dict(data, where=config_path or "perception")
+    cfg = load_config(config_path).perception
     if voxel_m is not None:
         cfg = cfg.replace(detect={"voxel_m": voxel_m})
     truth = load_scene(truth_path) if truth_path else None

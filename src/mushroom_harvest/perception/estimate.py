@@ -40,9 +40,22 @@ from scipy.optimize import least_squares
 from ..mushroom.geometry import MARGIN_FRACTION
 from . import EstimateConfig
 
+# Fixed rules of the fits (the tunable ones are EstimateConfig's); each with its reason.
 INLIER_M = 0.0015          # a point within this of the fitted surface counts as on it (m)
 GATE_M = 0.004             # points farther than this from a fit are not used in the next round (m)
 BELOW_RIM_M = 0.002        # points lower than this under the cap's underside are not the cap's (m)
+FLOOD_STEP_M = 0.0005    # water-level step of the watershed (m)
+MAX_TILT = math.tan(math.radians(30.0))        # bound of the fitted tilt parameters
+HEIGHT_RATIO = (0.15, 0.6)                     # cap height / cap diameter (0.6: scene.py's limit)
+TOP_PATCH_M = 0.006        # the apex height starts at the points this near (xy) the region's top
+TYPICAL_HEIGHT_RATIO = 0.43  # cap height / diameter the fit starts from (harvest-size caps: 0.38-0.48)
+CONTESTED_CELLS = 2   # cells either side of a boundary between two regions
+UNDER_TOP_M = 0.0025  # a point this far under its height-map cell's top is hidden under a surface (m)
+INTERIOR = 0.7        # share of the starting cap radius inside which hidden points are a stem
+RADIUS_SLACK = 1.2    # a fitted cap radius is at most this times the radius of its region's plan area
+RETRY_SHRINK = 0.9    # a fit pinned at the deepest cap is retried from this share of its radius
+RATIO_EDGE = 0.02     # a height ratio this near its bound scores less, down to 0 at the bound
+RIM_SLACK_M = 0.001   # and at most this beyond the 99th percentile of its points' distance from its axis (m)
 
 
 @dataclass(frozen=True)
@@ -140,9 +153,6 @@ def split_instances(hmap: HeightMap, cfg: EstimateConfig) -> tuple[np.ndarray, n
     return labels, hmap.origin + (tops[:, ::-1] + 0.5) * hmap.cell_m
 
 
-FLOOD_STEP_M = 0.0005    # water-level step of the watershed (m)
-
-
 def _flood(height: np.ndarray, markers: np.ndarray, mask: np.ndarray, step_m: float) -> np.ndarray:
     """Marker watershed by immersion: lower the water level from the highest top in ``step_m``
     steps; at each level every region grows (8-connected) into the cells of ``mask`` at or above
@@ -216,10 +226,6 @@ def axis_of(tilt: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-MAX_TILT = math.tan(math.radians(30.0))        # bound of the fitted tilt parameters
-HEIGHT_RATIO = (0.15, 0.6)                     # cap height / cap diameter (0.6: scene.py's limit)
-
-
 @dataclass(frozen=True)
 class CapFit:
     """A fitted cap: ``params = [apex x, y, z, tilt x, tilt y, cap radius a, height / diameter]``."""
@@ -288,10 +294,6 @@ def _sphere_fit(p: np.ndarray) -> tuple[np.ndarray, float]:
     sol, *_ = np.linalg.lstsq(A, (p * p).sum(axis=1), rcond=None)
     c = sol[:3]
     return c, float(math.sqrt(max(sol[3] + c @ c, 1e-12)))
-
-
-TOP_PATCH_M = 0.006        # the apex height starts at the points this near (xy) the region's top
-TYPICAL_HEIGHT_RATIO = 0.43  # cap height / diameter the fit starts from (harvest-size caps: 0.38-0.48)
 
 
 def initial_params(points: np.ndarray, top_xy: np.ndarray, area_m2: float, cfg: EstimateConfig) -> np.ndarray:
@@ -460,15 +462,6 @@ def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0,
         detections.append(Detection(fit.apex.copy(), fit.axis, 2.0 * fit.radius, fit.height, score, int(used.sum())))
     detections = [d for d in detections if d.score >= cfg.min_score]
     return _suppress_duplicates(detections, cfg.peak_radius_m)
-
-
-CONTESTED_CELLS = 2   # cells either side of a boundary between two regions
-UNDER_TOP_M = 0.0025  # a point this far under its height-map cell's top is hidden under a surface (m)
-INTERIOR = 0.7        # share of the starting cap radius inside which hidden points are a stem
-RADIUS_SLACK = 1.2    # a fitted cap radius is at most this times the radius of its region's plan area
-RETRY_SHRINK = 0.9    # a fit pinned at the deepest cap is retried from this share of its radius
-RATIO_EDGE = 0.02     # a height ratio this near its bound scores less, down to 0 at the bound
-RIM_SLACK_M = 0.001   # and at most this beyond the 99th percentile of its points' distance from its axis (m)
 
 
 def _contested(labels: np.ndarray, cells: int) -> np.ndarray:

@@ -69,19 +69,6 @@ def _camera(scene: Scene, target: int) -> Any:
                        pitch_deg=-15.0, width=480, height=360)
 
 
-def write_plan(result: PlanResult, out: Path, video: bool) -> None:
-    from ..report.plots import plot_plan
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "plan.json").write_text(json.dumps(result.to_json(), indent=2))
-    plot_plan(result, out / "plan.png")
-    if video and result.log.frames:
-        from ..report.video import write_video
-
-        dt = np.diff(result.log.frame_t_s).mean() if len(result.log.frame_t_s) > 1 else 0.04
-        write_video(out / "plan.mp4", result.log.frames, fps=1.0 / float(dt))
-
-
 @click.command("plan")
 @click.option("--scene", "scene_path", type=click.Path(dir_okay=False), default=None,
               help="bed file; default: one harvest-size mushroom")
@@ -107,6 +94,8 @@ def plan_cmd(scene_path: str | None, target: int | None, friction: float | None,
         result = plan_uprooting(scene, target_id, cfg, seed=seed,
                                 workers=cfg.mppi.workers if workers is None else workers, progress=callback,
                                 video_every=2 if video else 0, camera=_camera(scene, target_id) if video else None)
+    from ..report.plots import write_plan
+
     write_plan(result, Path(out), video)
     state = (f"detached at {result.detach_time_s:.2f} s by {result.motion}, tilt {result.tilt_at_detach_deg:.1f} deg"
              if result.detached else "not detached")
@@ -165,7 +154,7 @@ def sized_mushroom(cap_diameter_m: float) -> Scene:
 def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: int | None,
                workers: int | None, config_path: str | None, engine: str | None, out: str) -> None:
     """The paper's AB test: case A cap friction 1.0, case B 0.3, all else equal, over seeds."""
-    from ..report.plots import plot_abtest
+    from ..report.plots import plot_abtest, write_plan
 
     if seeds < 1:
         raise ConfigError(f"--seeds = {seeds}: must be >= 1")

@@ -20,7 +20,10 @@ from ..config import Config, ConfigError
 from ..mushroom.model import classify_motion
 from ..scene import Scene
 from ..task import (
+    CAP,
+    HAND_QUAT,
     QUANTITY_NAMES,
+    TCP,
     CostTerms,
     Q,
     UprootEnv,
@@ -116,9 +119,10 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
     if video_every and engine != "pybullet":
         master.close()
         raise ConfigError(f"--video renders the PyBullet master; with --engine {engine} plan without it")
+    opts = PlanOptions(seed=seed, workers=nworkers, progress=progress, video_every=video_every, camera=camera,
+                       run_full=run_full, stop_after_detach_s=stop_after_detach_s)
     try:
-        return _plan(master, sub, target_id, cfg, seed, nworkers, progress, video_every, run_full, camera, wall0,
-                     stop_after_detach_s)
+        return _plan(master, sub, target_id, cfg, opts, wall0)
     finally:
         master.close()
 
@@ -156,35 +160,47 @@ def after_detach(mppi: MPPI, cfg: Config, seed: int, executed: np.ndarray) -> MP
     return new
 
 
-def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, seed: int, nworkers: int,
-          progress: Progress | None, video_every: int, run_full: bool, camera: Any, wall0: float,
-          stop_after_detach_s: float | None = None) -> PlanResult:
+@dataclass(frozen=True)
+class PlanOptions:
+    """How one plan runs, beside the scene and the configuration (``plan_uprooting``'s keywords)."""
+
+    seed: int = 0
+    workers: int = 1                        # resolved: PyBullet processes or MuJoCo threads
+    progress: Progress | None = None
+    video_every: int = 0                    # render the master every n steps (0: no video)
+    camera: Any = None                      # the renderer of those frames
+    run_full: bool = False                  # carry on to the time limit after the goal
+    stop_after_detach_s: float | None = None
+
+
+def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, opts: PlanOptions, wall0: float) -> PlanResult:
+    """The master loop: close on the cap, then update MPPI and execute its first action each
+    control step until the goal, the stop after detachment, or the time limit."""
     master.close_on_cap()
     if not master.attached:
         raise ConfigError(f"mushroom {target_id} came free while the gripper closed on it "
                           f"({master.start_grip_N:.2f} N): check its material values")
     t_start = master.time_s
     pool = None
-    if nworkers > 1 and master.engine == "pybullet":
+    if opts.workers > 1 and master.engine == "pybullet":
         from .uproot import WorkerPool
 
-        pool = WorkerPool(sub, target_id, cfg, nworkers)
+        pool = WorkerPool(sub, target_id, cfg, opts.workers)
     env = UprootEnv(master, pool)
-    mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=seed, initial_plan=initial_plan(cfg, master.start_grip_N))
-    narrowed = False
+    mppi = MPPI(MppiSettings.from_config(cfg.mppi), seed=opts.seed,
+                initial_plan=initial_plan(cfg, master.start_grip_N))
     log = PlanLog()
     log.t_s.append(0.0)
     log.quantities.append(master.quantities())
     steps = round(cfg.mppi.time_limit_s / cfg.sim.control_dt_s)
-    planner_s = 0.0
-    reached = False
+    planner_s, reached, narrowed = 0.0, False, False
 
     def frame() -> None:
-        if camera is not None:
-            log.frames.append(camera.rgb(master.sim.world))
+        if opts.camera is not None:
+            log.frames.append(opts.camera.rgb(master.sim.world))
             log.frame_t_s.append(master.time_s - t_start)
 
-    if video_every:
+    if opts.video_every:
         frame()
     try:
         for k in range(steps):
@@ -192,61 +208,62 @@ def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, seed: int, nwork
             planner_s += result.stats.arithmetic_s + result.stats.sample_s
             q = master.apply(result.action)
             if q[Q["attached"]] < 0.5 and not narrowed:
-                mppi, narrowed = after_detach(mppi, cfg, seed, result.action), True
+                mppi, narrowed = after_detach(mppi, cfg, opts.seed, result.action), True
             if pool is not None:
                 pool.record(result.action, q)
             log.t_s.append(master.time_s - t_start)
             log.quantities.append(q)
             log.actions.append(result.action)
             log.best_cost.append(result.stats.cost_min)
-            if video_every and (k + 1) % video_every == 0:
+            if opts.video_every and (k + 1) % opts.video_every == 0:
                 frame()
             attached = q[Q["attached"]] > 0.5
-            if progress is not None:
+            if opts.progress is not None:
                 c = picking_cost(q[None, None], master.goal, cfg, master.yield_stress_Pa).total
-                progress(k + 1, steps, float(c[0, 0]), float(q[Q["von_mises_Pa"]]), not attached)
-            if not attached and np.linalg.norm(master.goal - q[3:6]) < cfg.cost.goal_tolerance_m:
+                opts.progress(k + 1, steps, float(c[0, 0]), float(q[Q["von_mises_Pa"]]), not attached)
+            if not attached and np.linalg.norm(master.goal - q[CAP]) < cfg.cost.goal_tolerance_m:
                 reached = True
-                if not run_full:
+                if not opts.run_full:
                     break
-            fail = master.failure
-            if (stop_after_detach_s is not None and fail is not None
-                    and master.time_s - fail.time_s >= stop_after_detach_s - 1e-9):
+            if _stopped_after_detach(master, opts.stop_after_detach_s):
                 break
     finally:
         if pool is not None:
             pool.close()
-    wall = time.perf_counter() - wall0
+    timing = {"total": time.perf_counter() - wall0, **env.times.split(), "planner": planner_s}
+    return _result(master, cfg, opts, log, t_start, reached, timing, env.times.updates)
+
+
+def _stopped_after_detach(master: Any, after_s: float | None) -> bool:
+    fail = master.failure
+    return after_s is not None and fail is not None and master.time_s - fail.time_s >= after_s - 1e-9
+
+
+def _result(master: Any, cfg: Config, opts: PlanOptions, log: PlanLog, t_start: float, reached: bool,
+            timing: dict[str, float], updates: int) -> PlanResult:
+    """The plan as a value: the failure and its classification, the waypoints, the timings."""
     qa = log.array()
-    terms = picking_cost(qa, master.goal, cfg, master.yield_stress_Pa)
     fail = master.failure
     detach_t = None if fail is None else fail.time_s - t_start
     keep: dict[int, str] = {0: "contact"}
     if detach_t is not None:  # the first logged pose after the failing physics step
         keep[int(np.argmax(qa[:, Q["attached"]] < 0.5))] = "detach"
-    tcp = qa[:, 0:3]
-    quats = qa[:, Q["qx"]:Q["qw"] + 1]
-    waypoints = extract_waypoints(np.asarray(log.t_s), tcp, quats, keep)
+    waypoints = extract_waypoints(np.asarray(log.t_s), qa[:, TCP], qa[:, HAND_QUAT], keep)
     stress = None if fail is None else {"axial_Pa": fail.axial_Pa, "bending_Pa": fail.bending_Pa,
                                         "torsion_Pa": fail.torsion_Pa}
     motion = None if fail is None else classify_motion(fail.axial_Pa, fail.bending_Pa, fail.torsion_Pa)
-    times = env.times
-    timing = {"total": wall, "rollouts": times.rollout_s, "stepping": times.stepping_s,
-              "failure_handling": times.failure_s, "state_sync": times.sync_s, "inter_process": times.ipc_s,
-              "cost": times.cost_s,
-              "planner": planner_s}
-    out = PlanResult(
+    return PlanResult(
         detached=fail is not None, detach_time_s=detach_t,
         tilt_at_detach_deg=None if fail is None else fail.tilt_deg,
         lift_at_detach_mm=None if fail is None else fail.apex_rise_m * 1e3,
         peak_grip_force_N=float(qa[:, Q["grip_N"]].max()), stress_at_detach=stress, motion=motion,
-        planning_wall_s=wall, sim_time_s=float(log.t_s[-1]), samples=cfg.mppi.samples,
-        horizon=cfg.mppi.horizon, seed=seed, friction=master.cap_friction,
-        workers=nworkers, waypoints=waypoints, timing=timing, log=log, terms=terms,
+        planning_wall_s=timing["total"], sim_time_s=float(log.t_s[-1]), samples=cfg.mppi.samples,
+        horizon=cfg.mppi.horizon, seed=opts.seed, friction=master.cap_friction,
+        workers=opts.workers, waypoints=waypoints, timing=timing, log=log,
+        terms=picking_cost(qa, master.goal, cfg, master.yield_stress_Pa),
         yield_stress_Pa=master.yield_stress_Pa, f_safe_N=cfg.gripper.f_safe_N,
-        reached_goal=reached, updates=times.updates, bed_apex_z=float(master.bed_apex_z),
+        reached_goal=reached, updates=updates, bed_apex_z=float(master.bed_apex_z),
         initial_grip_N=master.start_grip_N, engine=master.engine)
-    return out
 
 
-__all__ = ["ENGINES", "QUANTITY_NAMES", "PlanLog", "PlanResult", "plan_uprooting"]
+__all__ = ["ENGINES", "QUANTITY_NAMES", "PlanLog", "PlanOptions", "PlanResult", "plan_uprooting"]

@@ -30,8 +30,11 @@ from ..sim.mushroom import SimMushroom
 from ..sim.transforms import quat_from_rotvec, quat_mul, z_axis
 from ..sim.world import BedSim, SimState
 from ..task import (  # noqa: F401  (the task's names, re-exported for the PyBullet engine's users)
+    CAP,
     GRASP_CLEARANCE_M,
+    HAND_QUAT,
     QUANTITY_NAMES,
+    TCP,
     CostTerms,
     FailureRecord,
     Q,
@@ -122,9 +125,9 @@ class UprootSim:
         m, g = self.mushroom, self.gripper
         out = np.zeros(len(QUANTITY_NAMES))
         hand = g.pose()
-        out[0:3] = tcp_of(hand)
+        out[TCP] = tcp_of(hand)
         root, axis, tilt = m.axis_state()
-        out[3:6] = root + self._grip_height * axis
+        out[CAP] = root + self._grip_height * axis
         out[Q["grip_N"]] = float(self.sim.grip_forces(self.target_id).sum())
         if m.attached:
             w = m.root_wrench()
@@ -134,7 +137,7 @@ class UprootSim:
                 float(torsion)
         out[Q["tilt_deg"]] = tilt
         out[Q["apex_z"]] = float((root + m.apex_height_m * axis)[2])
-        out[Q["qx"]:Q["qw"] + 1] = hand.orientation
+        out[HAND_QUAT] = hand.orientation
         out[Q["neighbour_vm_Pa"]] = self._neighbour_vm
         out[Q["neighbours_detached"]] = sum(not n.attached for i, n in enumerate(self.sim.mushrooms) if i != self.index)
         out[Q["grip_cmd_N"]] = g.grip_force_N

@@ -54,17 +54,15 @@ def plot_demo(result: DemoResult, path: Path) -> Path:
 def plot_plan(result: PlanResult, path: Path) -> Path:
     """plan.png: the cost terms, Von Mises stress against S_y, grip force against f_safe, tilt
     and lift over the master's time."""
-    from ..task import Q
+    from ..task import COST_TERMS, Q
 
     q = result.log.array()
     t = np.asarray(result.log.t_s)
     fig, axes = plt.subplots(4, 1, figsize=(7.5, 9), sharex=True)
     terms = result.terms
-    axes[0].plot(t, terms.dist, label="C_dist (eq. 5)")
-    axes[0].plot(t, terms.force, label="C_force (eq. 6)")
-    axes[0].plot(t, terms.stress, label="C_stress (eq. 7)")
-    if np.any(terms.neighbour):
-        axes[0].plot(t, terms.neighbour, label="C_neigh (neighbours)")
+    for term in COST_TERMS:   # every declared term that is not zero throughout
+        if np.any(terms.values[term.name]):
+            axes[0].plot(t, terms.values[term.name], label=term.label)
     axes[0].plot(t, terms.total, "k", lw=1.2, label="C_pick (eq. 4)")
     axes[0].set_ylabel("cost per step")
     axes[1].plot(t, q[:, Q["von_mises_Pa"]] / 1e3, label="Von Mises")
@@ -125,3 +123,18 @@ def plot_abtest(case_a: PlanResult, case_b: PlanResult, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def write_plan(result: PlanResult, out: Path, video: bool) -> None:
+    """A plan's files: ``plan.json`` (``PlanResult.to_json``), ``plan.png`` and, with ``video``
+    and frames, ``plan.mp4``."""
+    import json
+
+    from .video import write_video
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "plan.json").write_text(json.dumps(result.to_json(), indent=2))
+    plot_plan(result, out / "plan.png")
+    if video and result.log.frames:
+        dt = np.diff(result.log.frame_t_s).mean() if len(result.log.frame_t_s) > 1 else 0.04
+        write_video(out / "plan.mp4", result.log.frames, fps=1.0 / float(dt))
