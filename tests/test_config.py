@@ -93,7 +93,7 @@ def test_perception_is_a_section_of_the_one_configuration() -> None:
     moved = cfg.replace(perception={"scan": {"radius_m": 0.5}})
     assert moved.perception.scan.views == 4 and moved.perception.scan.radius_m == 0.5
     assert Config.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ConfigError, match="perception: scan.views"):
+    with pytest.raises(ConfigError, match=r"perception: scan\.views"):
         Config.from_dict({"perception": {"scan": {"views": 0}}})
-    with pytest.raises(ConfigError, match="camera.far_m"):
+    with pytest.raises(ConfigError, match=r"camera\.far_m"):
         Config.from_dict({"perception": {"camera": {"far_m": 0.01}}})

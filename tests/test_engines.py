@@ -208,3 +208,31 @@ def test_mujoco_failure_scheme_equals_stepping_with_a_check_every_step(neighbour
         assert np.array_equal(traj.states, want)
     finally:
         u.close()
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_mujoco_a_released_mushroom_falls_over_and_comes_to_rest(axis: str) -> None:
+    """After failure the six chain joints are the free mushroom's coordinates (no springs, no
+    damping): a tilted mushroom whose root fails at once falls onto the casing and lies still,
+    with no flinging and nothing singular (tilted about x or y, the second hinge's axis)."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    spec = replace(default_mushroom(), orientation=tuple(Rotation.from_euler(axis, 25, degrees=True).as_quat()))
+    cfg = Config().replace(mushroom={"yield_stress_Pa": 10.0})   # its own weight breaks it
+    u = MjUprootSim(Scene(single_mushroom_scene().bed, (spec,)), 0, cfg, park_hand=True)
+    try:
+        standing = u.apexes()[0].copy()
+        path = []
+        for _ in range(30):
+            u.hold(0.05)
+            path.append(u.apexes()[0].copy())
+        path_mm = np.array(path) * 1e3
+        assert not u.attached and np.isfinite(u.physics).all()
+        assert path_mm[-1, 2] < standing[2] * 1e3 - 15.0                    # it fell over ...
+        assert np.linalg.norm(path_mm[:, :2], axis=1).max() < 60.0          # ... beside its root
+        assert path_mm[:, 2].min() > 0.0                                     # never into the casing
+        assert np.abs(path_mm[-1] - path_mm[-5]).max() < 0.5                 # and lies still
+    finally:
+        u.close()

@@ -16,7 +16,7 @@ from ..config import Config
 from ..mushroom.loads import LoadResponse
 from ..mushroom.model import RootSection
 from ..scene import Bed, MushroomSpec, Scene
-from .model import build_uproot_model
+from .model import build_uproot_model, hold_timeconst_s
 
 _JOINT = {"axial": 0, "bend": 1, "twist": 3, "side": 1}
 
@@ -31,8 +31,9 @@ def ramp_load(spec: MushroomSpec, cfg: Config, mode: str, peak: float, duration_
                            cap_diameter=spec.cap_diameter, cap_height=spec.cap_height,
                            stem_diameter=spec.stem_diameter, stem_height=spec.stem_height,
                            mass=spec.mass, material=spec.material)
+    # the constraint softness of the planner's master (MjUprootSim)
     um = build_uproot_model(Scene(Bed(), (centred,)), cfg, (np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0])),
-                            cfg.gripper.max_opening_m, cfg.sim.physics_dt_s)
+                            cfg.gripper.max_opening_m, cfg.sim.physics_dt_s, hold_timeconst_s(cfg))
     model, data = um.model, um.initial_data()
     mi = um.mushrooms[0]
     stem = model.body("stem_0").id

@@ -31,17 +31,21 @@ Hand (the Franka hand's geometry, ``sim/gripper.py``)
 Contacts
     Elliptic friction cones with ``impratio`` 10 (the default pyramidal cone let a gripped cap creep
     centimetres under a slow pull; the elliptic cone holds it), Newton solver, no warm start (so a
-    rollout from a recorded state is an exact function of that state: ``rollout.py`` resumes
-    samples from recorded states after a root failure). MuJoCo combines two geoms' frictions by
-    their maximum where PyBullet multiplies them; the cap geoms therefore carry the *product*
-    ``finger_friction * cap_lateral_friction`` with a higher ``priority``, so a finger on a cap of
-    friction 0.3 grips with 0.3 in both engines. The cap's contact softness is a time constant
+    rollout from a recorded state is an exact function of that state: ``uproot.py`` resumes
+    samples from recorded states after a root failure). Every contact is an explicit pair
+    (``_contact_pairs``) whose friction is the *product* of the two bodies' frictions, as PyBullet
+    combines them (MuJoCo's own rule takes the larger of two geoms'): a finger (1.0) on a cap of
+    friction 0.3 grips with 0.3, a cap on the casing slides with 0.8 x 0.3, two caps with 0.3^2,
+    as in PyBullet. condim 3: PyBullet's spinning friction multiplies too (0.001 x 0.001 m),
+    which is nothing, so torsional friction is left out. The contact softness is a time constant
     (``solref``, the same as the hard equalities': twice the coarser of the master's and the
     rollouts' step), not PyBullet's c_k, c_d: given to MuJoCo directly (a negative ``solref``),
     3000 N/m made the contact depend on the step, and 2 ms samples' root stress lagged the 1 ms
     master's by 11% of S_y in a pull; with the time constant they agree within 1%.
     noslip iterations and a higher ``impratio`` (100) were tried and changed neither the
     slip tests nor that lag, at 10-30% more time per step.
+    The touch sensor reads every contact within 2 mm of a pad's inner face, and, recorded by
+    ``mujoco.rollout``, the forces of the last physics step (computed from the state before it).
 """
 
 from __future__ import annotations
@@ -53,20 +57,18 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..config import Config
+from ..hand import FINGER_JOINT_Z_M, HAND_HALF_EXTENTS
 from ..mushroom.geometry import cap_points
 from ..mushroom.model import RootStiffness, root_stiffness
 from ..scene import MushroomSpec, Scene
 
-TCP_OFFSET_M = 0.1034        # flange to the middle of the finger pads (Franka Panda)
-FINGER_JOINT_Z_M = 0.0584    # flange to the finger joints (Franka hand)
-HAND_HALF_EXTENTS = (0.02, 0.1, 0.025)
 CASING_THICKNESS_M = 0.02
 LINK_MASS_KG = 1e-4          # the shapeless chain links
 LINK_INERTIA = 1e-7
-ROOT_MASS_KG = 1e-3
-ROOT_INERTIA = 1e-6
 FINGER_DAMPING_NS_M = 20.0   # slows the close to ~0.05-0.15 m/s (PyBullet's finger speed limit)
 IMPRATIO = 10.0
+BULLET_DEFAULT_FRICTION = 0.5     # PyBullet's lateral friction of a body that sets none (the hand's box)
+PAD_SENSOR_HALF_M = 0.002         # the touch sensor's reach either side of a finger pad's inner face
 #: weld data: anchor at the body's origin, relative pose taken from the start configuration
 #: (a zero quaternion), torque scale 1
 WELD_AT_START = [0.0] * 10 + [1.0, 0.0]
@@ -84,7 +86,6 @@ class MushroomIndex:
     spec: MushroomSpec
     base_qpos: int       # first of the 6 chain joints: slide x, y (held), slide z, hinge x, y, z (the root)
     chain_qpos: int      # first of the 4 root joints (slide z, hinge x, y, z)
-    base_dof: int
     spring_ctrl: int     # first of the 4 spring gates
     hold_eq: int         # first of the 2 joint equalities that hold the base to the casing
     stiffness: RootStiffness
@@ -151,9 +152,7 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
     stem = parent
     gap = min(cfg.sim.stem_contact_gap_m, 0.5 * m.stem_height)
     stem_len = m.stem_height - gap
-    mu_cap = cfg.gripper.finger_friction * mat.cap_lateral_friction
-    contact = {"friction": [mu_cap, mat.cap_spinning_friction, 0.0], "priority": 1,
-               "solref": solref}
+    contact = {"contype": 0, "conaffinity": 0}   # contacts come from explicit pairs (build_uproot_model)
     stem.add_geom(name=f"stem_{i}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                   size=[m.stem_diameter / 2.0, stem_len / 2.0, 0.0], pos=[0, 0, gap + stem_len / 2.0],
                   rgba=[0.97, 0.95, 0.9, 1.0], mass=0.0, **contact)
@@ -170,6 +169,47 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
         spec_mj.add_equality(name=f"root_{i}_hold{j}", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,
                              name1=f"root_{i}_j{j}", data=[0.0] * 12, solref=solref)
     return k, kp, rest
+
+
+def rollout_dt_s(cfg: Config) -> float:
+    """MuJoCo's rollout physics step: ``mujoco.rollout_physics_dt_s``, else ``mppi``'s, else the master's."""
+    return cfg.mujoco.rollout_physics_dt_s or cfg.mppi.rollout_physics_dt_s or cfg.sim.physics_dt_s
+
+
+def hold_timeconst_s(cfg: Config) -> float:
+    """One constraint softness for a master and its samples: twice the coarser of their steps."""
+    return 2.0 * max(rollout_dt_s(cfg), cfg.sim.physics_dt_s)
+
+
+def _contact_pairs(s: mujoco.MjSpec, scene: Scene, cfg: Config, solref: list[float]) -> None:
+    """Every contact the task can make, as an explicit pair with PyBullet's friction: the
+    *product* of the two bodies' frictions (MuJoCo would take the larger of two geoms'). The
+    geoms themselves collide with nothing (contype = conaffinity = 0), so no other contact exists:
+    not the hand with its own fingers, nor a stem with its own cap."""
+    g = cfg.gripper
+    bullet_mu = {"casing": cfg.sim.casing_friction, "hand_geom": BULLET_DEFAULT_FRICTION,
+                 "finger_left_geom": g.finger_friction, "finger_right_geom": g.finger_friction}
+    parts: list[list[str]] = []
+    for i, m in enumerate(scene.mushrooms):
+        mu = m.material_config(cfg.mushroom).cap_lateral_friction
+        bullet_mu[f"stem_{i}_geom"] = bullet_mu[f"cap_{i}_geom"] = mu
+        parts.append([f"stem_{i}_geom", f"cap_{i}_geom"])
+    hand = ["hand_geom", "finger_left_geom", "finger_right_geom"]
+
+    def pair(a: str, b: str) -> None:
+        mu = bullet_mu[a] * bullet_mu[b]
+        s.add_pair(geomname1=a, geomname2=b, condim=3, friction=[mu, mu, 0.0, 0.0, 0.0], solref=solref)
+
+    for a in hand:
+        pair(a, "casing")
+    for i, mine in enumerate(parts):
+        for geom in mine:
+            pair(geom, "casing")
+            for a in hand:
+                pair(a, geom)
+            for other in parts[i + 1:]:
+                for b in other:
+                    pair(geom, b)
 
 
 def _joint_qpos(model: mujoco.MjModel, name: str) -> int:
@@ -206,7 +246,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
     s.worldbody.add_geom(name="casing", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
                          pos=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0],
-                         friction=[cfg.sim.casing_friction, 0.001, 0.0], rgba=[0.36, 0.27, 0.2, 1.0])
+                         rgba=[0.36, 0.27, 0.2, 1.0], contype=0, conaffinity=0)
     stiff = [_mushroom(s, m, cfg, i, solref) for i, m in enumerate(scene.mushrooms)]
 
     g = cfg.gripper
@@ -216,7 +256,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     hand.add_freejoint(name="hand_free")
     hand_z = FINGER_JOINT_Z_M - HAND_HALF_EXTENTS[2]
     hand.add_geom(name="hand_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(HAND_HALF_EXTENTS),
-                  pos=[0, 0, hand_z], mass=g.hand_mass_kg, friction=[g.finger_friction, 0.001, 0.0])
+                  pos=[0, 0, hand_z], mass=g.hand_mass_kg, contype=0, conaffinity=0)
     half_f = [g.finger_width_m / 2.0, g.finger_thickness_m / 2.0, g.finger_length_m / 2.0]
     for side, name in ((1.0, "left"), (-1.0, "right")):
         f = hand.add_body(name=f"finger_{name}", pos=[0, 0, FINGER_JOINT_Z_M])
@@ -224,10 +264,12 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
                     range=[0.0, g.max_opening_m / 2.0], limited=True, damping=FINGER_DAMPING_NS_M)
         centre = [0.0, side * g.finger_thickness_m / 2.0, g.finger_length_m / 2.0]
         f.add_geom(name=f"finger_{name}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=half_f, pos=centre,
-                   mass=g.finger_mass_kg, friction=[g.finger_friction, 0.001, 0.0], rgba=[0.25, 0.25, 0.28, 1])
-        # the pad's inner face (towards the other finger) and a little beyond
-        pad = [half_f[0] * 1.2, g.finger_thickness_m / 2.0 + 0.004, half_f[2] * 1.2]
-        f.add_site(name=f"pad_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=pad, pos=centre)
+                   mass=g.finger_mass_kg, rgba=[0.25, 0.25, 0.28, 1], contype=0, conaffinity=0)
+        # the pad's inner face (towards the other finger, at y = 0 of the finger) +-2 mm: what
+        # touches it is the cap between the fingers, not a neighbour against the outer face
+        pad = [half_f[0] * 1.2, PAD_SENSOR_HALF_M, half_f[2] * 1.2]
+        f.add_site(name=f"pad_{name}", type=mujoco.mjtGeom.mjGEOM_BOX, size=pad,
+                   pos=[0.0, 0.0, g.finger_length_m / 2.0])
         s.add_actuator(name=f"finger_{name}_motor", target=f"finger_{name}_slide", trntype=mujoco.mjtTrn.mjTRN_JOINT,
                        gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[1.0] + [0.0] * 9,
                        biastype=mujoco.mjtBias.mjBIAS_NONE, ctrllimited=True,
@@ -238,10 +280,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
                    name1="finger_left_slide", name2="finger_right_slide", data=[0.0, 1.0] + [0.0] * 10)
     s.add_equality(name="hand_weld", type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
                    name1="hand", name2="flange_target", solref=solref, data=WELD_AT_START)
-    # fingers do not collide with their own hand
-    for name in ("left", "right"):
-        s.add_exclude(bodyname1="hand", bodyname2=f"finger_{name}")
-    s.add_exclude(bodyname1="finger_left", bodyname2="finger_right")
+    _contact_pairs(s, scene, cfg, solref)
     model = s.compile()
 
     index = []
@@ -249,8 +288,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
         j0 = model.joint(f"root_{i}_j0")
         spring = int(model.actuator(f"root_{i}_spring0").id)
         hold = int(model.equality(f"root_{i}_hold0").id)
-        index.append(MushroomIndex(m, int(j0.qposadr[0]), int(j0.qposadr[0]) + 2, int(j0.dofadr[0]), spring, hold,
-                                   k, kp, rest))
+        index.append(MushroomIndex(m, int(j0.qposadr[0]), int(j0.qposadr[0]) + 2, spring, hold, k, kp, rest))
     return UprootModel(
         model=model, mushrooms=tuple(index), hand_qpos=int(model.joint("hand_free").qposadr[0]),
         finger_qpos=(_joint_qpos(model, "finger_left_slide"), _joint_qpos(model, "finger_right_slide")),

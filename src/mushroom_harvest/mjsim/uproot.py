@@ -56,7 +56,7 @@ from ..task import (
     grip_point,
     start_grip_N,
 )
-from .model import UprootModel, build_uproot_model
+from .model import UprootModel, build_uproot_model, hold_timeconst_s, rollout_dt_s
 
 STATE_SPEC = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 CONTROL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_EQ_ACTIVE
@@ -137,8 +137,7 @@ class MjUprootSim:
         grasp = top_down(grip_point(spec) + np.array([0.0, 0.0, 1.0 if park_hand else 0.0]), yaw)
         hand = (grasp.position, grasp.orientation)
         opening = grasp_opening_m(spec)
-        roll_dt = cfg.mujoco.rollout_physics_dt_s or cfg.mppi.rollout_physics_dt_s or cfg.sim.physics_dt_s
-        tc = 2.0 * max(roll_dt, cfg.sim.physics_dt_s)  # one constraint stiffness for master and samples
+        roll_dt, tc = rollout_dt_s(cfg), hold_timeconst_s(cfg)
         self.master_model = build_uproot_model(scene, cfg, hand, opening, cfg.sim.physics_dt_s, tc)
         self.rollout_model = (self.master_model if roll_dt == cfg.sim.physics_dt_s
                               else build_uproot_model(scene, cfg, hand, opening, roll_dt, tc))
@@ -166,6 +165,7 @@ class MjUprootSim:
         self._dv = np.array([m.max_linear_accel_m_s2] * 3 + [m.max_angular_accel_rad_s2] * 3) * dt
         self._vmax = np.array([m.max_linear_speed_m_s] * 3 + [m.max_angular_speed_rad_s] * 3)
         self.last_rollout_split: dict[str, float] | None = None
+        self._last_quantities: np.ndarray | None = None
 
     def _init_arrays(self, um: UprootModel) -> None:
         ms = um.mushrooms
@@ -407,6 +407,7 @@ class MjUprootSim:
         self._advance(traj, um)
         self.twist, self.target_pos, self.target_quat = twist[0], pos[0], quat[0]
         self.grip_N = float(q[0, -1, Q["grip_cmd_N"]])
+        self._last_quantities = q[0, -1].copy()
         return q[0, -1]
 
     def _advance(self, traj: Trajectory, um: UprootModel) -> None:
@@ -433,6 +434,9 @@ class MjUprootSim:
         """Step the master with the hand where it is and the grip as commanded (a settle)."""
         um = self.master_model
         n = round(seconds / um.model.opt.timestep)
+        if n < 1:
+            return
+        self._last_quantities = None
         fpos = np.broadcast_to(self.target_pos, (1, n, 3))
         fquat = np.broadcast_to(self.target_quat[[3, 0, 1, 2]], (1, n, 4))
         control = self._controls(um, np.full((1, n), self.grip_N), fpos, fquat, 1)
@@ -445,15 +449,23 @@ class MjUprootSim:
         self.hold(settle_s)
 
     def quantities(self) -> np.ndarray:
-        """The master's quantities now (the state reached by the last step)."""
+        """The master's quantities now: those of the last control step, or (after a settle or a
+        restore) the state's own, read with the commands in force; a neighbour's stress is then
+        its stress now, not a period's peak."""
+        if self._last_quantities is not None:
+            return self._last_quantities.copy()
+        um = self.master_model
         n = len(self.scene.mushrooms)
         traj = Trajectory(self.physics[None, None], np.zeros((1, 1, 2)),
                           np.where(self.attached_all, self._von_mises(self.physics), 0.0)[None, None],
                           np.full((1, n), -1))
         data = self._master_data[0]
-        mujoco.mj_setState(self.master_model.model, data, self.physics, STATE_SPEC)
-        mujoco.mj_forward(self.master_model.model, data)
-        traj.touch[0, 0] = data.sensordata[list(self.master_model.touch_sensor)]
+        row = self._controls(um, np.array([[self.grip_N]]), self.target_pos[None, None],
+                             self.target_quat[[3, 0, 1, 2]][None, None], 1)[0, 0]
+        mujoco.mj_setState(um.model, data, self.physics, STATE_SPEC)
+        mujoco.mj_setState(um.model, data, row, CONTROL_SPEC)
+        mujoco.mj_forward(um.model, data)
+        traj.touch[0, 0] = data.sensordata[list(um.touch_sensor)]
         return self._quantities(traj, np.array([[self.grip_N]]), 1)[0, 0]
 
     def apexes(self) -> np.ndarray:
@@ -476,6 +488,7 @@ class MjUprootSim:
         self.grip_N = state.grip_N
         self.attached_all = state.attached.copy()
         self.failures = list(state.failures)
+        self._last_quantities = None
 
     def discard(self, state: MjState) -> None:
         """Nothing to free: a MuJoCo state is a plain array."""
