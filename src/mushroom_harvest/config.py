@@ -233,7 +233,9 @@ class MppiConfig:
     samples_after_detach: int = _field(
         30, "samples K once the master's root has failed (0: samples); the search that decides pull or bend keeps "
             "the paper's K, lifting the freed cap to the goal needs fewer", -1, 100000)
-    horizon_after_detach: int = _field(10, "horizon T once the master's root has failed (0: horizon)", -1, 10000)
+    horizon_after_detach: int = _field(
+        0, "horizon T once the master's root has failed (0: horizon); at 10 a plan let the grip on a freed cap sag "
+           "to 0.8 N and the real cap slid out (a single bed that 20 harvests)", -1, 10000)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
     workers: int = _field(0, "rollout worker processes (PyBullet) or threads (MuJoCo); 0 = one per CPU core", -1, 256)
     engine: str = _field("pybullet", "physics engine of the planner's master and rollouts (the real world of the "

@@ -145,8 +145,8 @@ def after_detach(mppi: MPPI, cfg: Config, seed: int, executed: np.ndarray) -> MP
     ``mppi.horizon_after_detach`` steps (0: unchanged), warm-started from the current plan.
 
     Before the failure the search decides *how* the root gives way (pull or bend) and needs the
-    paper's 60 x 20; after it, the task is to lift a held cap to the goal, which a smaller search
-    does as well (README, "Real-time planning") at a fraction of the rollouts."""
+    paper's 60 x 20; after it, the task is to lift a held cap to the goal, which half the samples
+    do as well (README, "The uprooting planner") at half the rollouts."""
     m = cfg.mppi
     samples, horizon = m.samples_after_detach or m.samples, m.horizon_after_detach or m.horizon
     if (samples, horizon) == (mppi.settings.samples, mppi.settings.horizon):
