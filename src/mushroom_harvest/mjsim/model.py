@@ -32,13 +32,14 @@ Contacts
     Elliptic friction cones with ``impratio`` 10 (the default pyramidal cone let a gripped cap creep
     centimetres under a slow pull; the elliptic cone holds it), Newton solver, no warm start (so a
     rollout from a recorded state is an exact function of that state: ``uproot.py`` resumes
-    samples from recorded states after a root failure). Every contact is an explicit pair
-    (``_contact_pairs``) whose friction is the *product* of the two bodies' frictions, as PyBullet
-    combines them (MuJoCo's own rule takes the larger of two geoms'): a finger (1.0) on a cap of
-    friction 0.3 grips with 0.3, a cap on the casing slides with 0.8 x 0.3, two caps with 0.3^2,
-    as in PyBullet. condim 3: PyBullet's spinning friction multiplies too (0.001 x 0.001 m),
-    which is nothing, so torsional friction is left out. The contact softness is a time constant
-    (``solref``, the same as the hard equalities': twice the coarser of the master's and the
+    samples from recorded states after a root failure). Every contact of a cap or stem with the
+    hand or another mushroom is an explicit pair (``_contact_pairs``) whose friction is the
+    *product* of the two bodies' frictions, as PyBullet combines them (MuJoCo's own rule takes the
+    larger of two geoms'): a finger (1.0) on a cap of friction 0.3 grips with 0.3, two caps touch
+    with 0.3^2, as in PyBullet. The casing's contacts use its friction times the configured cap
+    friction (0.8 x 0.3 where PyBullet has 0.8 x the mushroom's own). condim 3: PyBullet's
+    spinning frictions multiply too (0.001 x 0.001 m), which is nothing, so torsion is left out.
+    The contact softness is a time constant (``solref``, the same as the hard equalities': twice the coarser of the master's and the
     rollouts' step), not PyBullet's c_k, c_d: given to MuJoCo directly (a negative ``solref``),
     3000 N/m made the contact depend on the step, and 2 ms samples' root stress lagged the 1 ms
     master's by 11% of S_y in a pull; with the time constant they agree within 1%.
@@ -152,7 +153,9 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
     stem = parent
     gap = min(cfg.sim.stem_contact_gap_m, 0.5 * m.stem_height)
     stem_len = m.stem_height - gap
-    contact = {"contype": 0, "conaffinity": 0}   # contacts come from explicit pairs (build_uproot_model)
+    # touches the casing by MuJoCo's own collision (its broad phase prunes the far pairs); every
+    # other contact of a mushroom is an explicit pair (``_contact_pairs``)
+    contact = {"contype": 1, "conaffinity": 0}
     stem.add_geom(name=f"stem_{i}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
                   size=[m.stem_diameter / 2.0, stem_len / 2.0, 0.0], pos=[0, 0, gap + stem_len / 2.0],
                   rgba=[0.97, 0.95, 0.9, 1.0], mass=0.0, **contact)
@@ -182,12 +185,14 @@ def hold_timeconst_s(cfg: Config) -> float:
 
 
 def _contact_pairs(s: mujoco.MjSpec, scene: Scene, cfg: Config, solref: list[float]) -> None:
-    """Every contact the task can make, as an explicit pair with PyBullet's friction: the
-    *product* of the two bodies' frictions (MuJoCo would take the larger of two geoms'). The
-    geoms themselves collide with nothing (contype = conaffinity = 0), so no other contact exists:
-    not the hand with its own fingers, nor a stem with its own cap."""
+    """The contacts that hold, push and squeeze caps, as explicit pairs with PyBullet's friction:
+    the *product* of the two bodies' frictions (MuJoCo would take the larger of two geoms'): the
+    hand and each finger with every stem and cap, and the mushrooms with each other. The casing
+    collides by MuJoCo's own rule (its broad phase prunes the far pairs: as pairs with the casing,
+    which bounds everything, a step cost 24 instead of 14 us) with one friction, its own times the
+    configured cap friction (a cap lying on it; a mushroom's own value may differ by the spread)."""
     g = cfg.gripper
-    bullet_mu = {"casing": cfg.sim.casing_friction, "hand_geom": BULLET_DEFAULT_FRICTION,
+    bullet_mu = {"hand_geom": BULLET_DEFAULT_FRICTION,
                  "finger_left_geom": g.finger_friction, "finger_right_geom": g.finger_friction}
     parts: list[list[str]] = []
     for i, m in enumerate(scene.mushrooms):
@@ -200,11 +205,8 @@ def _contact_pairs(s: mujoco.MjSpec, scene: Scene, cfg: Config, solref: list[flo
         mu = bullet_mu[a] * bullet_mu[b]
         s.add_pair(geomname1=a, geomname2=b, condim=3, friction=[mu, mu, 0.0, 0.0, 0.0], solref=solref)
 
-    for a in hand:
-        pair(a, "casing")
     for i, mine in enumerate(parts):
         for geom in mine:
-            pair(geom, "casing")
             for a in hand:
                 pair(a, geom)
             for other in parts[i + 1:]:
@@ -246,7 +248,9 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
     s.worldbody.add_geom(name="casing", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
                          pos=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0],
-                         rgba=[0.36, 0.27, 0.2, 1.0], contype=0, conaffinity=0)
+                         rgba=[0.36, 0.27, 0.2, 1.0], contype=0, conaffinity=1, priority=1,
+                         friction=[cfg.sim.casing_friction * cfg.mushroom.cap_lateral_friction, 0.0, 0.0],
+                         solref=solref)
     stiff = [_mushroom(s, m, cfg, i, solref) for i, m in enumerate(scene.mushrooms)]
 
     g = cfg.gripper
@@ -256,7 +260,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     hand.add_freejoint(name="hand_free")
     hand_z = FINGER_JOINT_Z_M - HAND_HALF_EXTENTS[2]
     hand.add_geom(name="hand_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(HAND_HALF_EXTENTS),
-                  pos=[0, 0, hand_z], mass=g.hand_mass_kg, contype=0, conaffinity=0)
+                  pos=[0, 0, hand_z], mass=g.hand_mass_kg, contype=1, conaffinity=0)
     half_f = [g.finger_width_m / 2.0, g.finger_thickness_m / 2.0, g.finger_length_m / 2.0]
     for side, name in ((1.0, "left"), (-1.0, "right")):
         f = hand.add_body(name=f"finger_{name}", pos=[0, 0, FINGER_JOINT_Z_M])
@@ -264,7 +268,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
                     range=[0.0, g.max_opening_m / 2.0], limited=True, damping=FINGER_DAMPING_NS_M)
         centre = [0.0, side * g.finger_thickness_m / 2.0, g.finger_length_m / 2.0]
         f.add_geom(name=f"finger_{name}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=half_f, pos=centre,
-                   mass=g.finger_mass_kg, rgba=[0.25, 0.25, 0.28, 1], contype=0, conaffinity=0)
+                   mass=g.finger_mass_kg, rgba=[0.25, 0.25, 0.28, 1], contype=1, conaffinity=0)
         # the pad's inner face (towards the other finger, at y = 0 of the finger) +-2 mm: what
         # touches it is the cap between the fingers, not a neighbour against the outer face
         pad = [half_f[0] * 1.2, PAD_SENSOR_HALF_M, half_f[2] * 1.2]
