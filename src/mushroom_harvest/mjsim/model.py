@@ -40,9 +40,10 @@ Contacts
     friction (0.8 x 0.3 where PyBullet has 0.8 x the mushroom's own). condim 3: PyBullet's
     spinning frictions multiply too (0.001 x 0.001 m), which is nothing, so torsion is left out.
     The contact softness is a time constant (``solref``, the same as the hard equalities': twice
-    the coarser of the master's and the rollouts' step), not PyBullet's c_k, c_d: given to MuJoCo directly (a negative ``solref``),
-    3000 N/m made the contact depend on the step, and 2 ms samples' root stress lagged the 1 ms
-    master's by 11% of S_y in a pull; with the time constant they agree within 1%.
+    the coarser of the master's and the rollouts' step), not PyBullet's c_k, c_d: given to MuJoCo
+    directly (a negative ``solref``), 3000 N/m made the contact depend on the step, and 2 ms
+    samples' root stress lagged the 1 ms master's by 11% of S_y in a pull; with the time constant
+    they agree within 1%.
     noslip iterations and a higher ``impratio`` (100) were tried and changed neither the
     slip tests nor that lag, at 10-30% more time per step.
     The touch sensor reads every contact within 2 mm of a pad's inner face, and, recorded by
