@@ -70,9 +70,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--modes", nargs="+", default=["until_goal", "full"], choices=["until_goal", "full"])
     ap.add_argument("--paper-after-detach", action="store_true", help="60 x 20 after the root failed too")
+    ap.add_argument("--after-detach", type=int, nargs=2, metavar=("K", "T"), default=None,
+                    help="samples and horizon once the root has failed (default: the configuration's)")
     ap.add_argument("--out", default="benchmarks/results/planner.json")
     args = ap.parse_args()
     mppi = {"samples_after_detach": 0, "horizon_after_detach": 0} if args.paper_after_detach else {}
+    if args.after_detach:
+        mppi = {"samples_after_detach": args.after_detach[0], "horizon_after_detach": args.after_detach[1]}
     cfg = Config().replace(mushroom={"cap_lateral_friction": 0.3}, mppi=mppi)
     steps = {e: step_cost_us(e, cfg) for e in args.engines}
     for e, v in steps.items():
@@ -104,8 +108,8 @@ def main() -> None:
     c = Config()
     result = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
               "settings": {"samples": c.mppi.samples, "horizon": c.mppi.horizon,
-                           "after_detach": None if args.paper_after_detach else
-                           [c.mppi.samples_after_detach, c.mppi.horizon_after_detach],
+                           "after_detach": [cfg.mppi.samples_after_detach or cfg.mppi.samples,
+                                            cfg.mppi.horizon_after_detach or cfg.mppi.horizon],
                            "steps": 140, "case": "B (mu 0.3)", "master_physics_dt_s": c.sim.physics_dt_s,
                            "rollout_physics_dt_s": {"pybullet": c.mppi.rollout_physics_dt_s,
                                                     "mujoco": c.mujoco.rollout_physics_dt_s}},
