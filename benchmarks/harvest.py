@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from mushroom_harvest.config import Config
-from mushroom_harvest.harvest_commands import evaluate_beds
+from mushroom_harvest.evaluate import evaluate_beds
 
 ANCHORS = {
     "singles_target": 0.95, "clusters_target": 0.85, "bruise_rate_max": 0.02, "collateral_rate_max": 0.02,

@@ -132,7 +132,8 @@ def demo_cmd(out: str, samples: int | None, seed: int, video: bool, engine: str 
     """The main job: the whole harvesting loop (Algorithm 1) on the bed shipped with the package.
     Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome)
     and OUT/harvest.mp4 (the real-world run)."""
-    from .harvest_commands import configured, demo_scene, echo_summary, run_harvest
+    from .evaluate import demo_scene, run_harvest
+    from .harvest_commands import configured, echo_summary
 
     cfg = configured(None, samples, None, engine)
     summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo")

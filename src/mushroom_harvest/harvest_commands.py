@@ -2,24 +2,15 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import click
 
 from .config import Config, ConfigError, load_config
-from .scene import Scene, generate_bed, load_scene
-
-DEMO_BED = "demo_bed.yaml"
-
-
-def demo_scene() -> Scene:
-    """The bed shipped with the package for ``mushroom-harvest demo``."""
-    with resources.as_file(resources.files("mushroom_harvest") / "data" / DEMO_BED) as path:
-        return load_scene(path)
+from .evaluate import evaluate_beds, run_harvest
+from .scene import load_scene
 
 
 def configured(config_path: str | None, samples: int | None, detector: str | None,
@@ -32,39 +23,6 @@ def configured(config_path: str | None, samples: int | None, detector: str | Non
     if detector is not None:
         cfg = cfg.replace(harvest={"detector": detector})
     return cfg
-
-
-def run_harvest(scene: Scene, cfg: Config, out: Path, seed: int, video: bool, workers: int | None,
-                label: str = "harvest") -> dict[str, Any]:
-    """The loop with a live status line; writes summary.json, report.html, harvest.mp4 into ``out``."""
-    from rich.console import Console
-
-    from .pipeline import harvest
-    from .report.harvest import write_json, write_report
-
-    out.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True)
-    t0 = time.perf_counter()
-    with console.status(f"[bold]{label}: starting") as status:
-        def note(msg: str) -> None:
-            status.update(f"[bold]{label}[/bold] ({time.perf_counter() - t0:.0f} s): {msg}")
-            if msg.endswith(("harvested", "not detached", "lost")) or "unreachable" in msg:
-                console.log(msg)
-
-        result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers)
-    summary = result.summary()
-    summary["seed"] = seed
-    summary["engine"] = cfg.mppi.engine
-    write_json(out / "summary.json", summary)
-    video_name = None
-    if video and result.frames:
-        from .pipeline import VIDEO_PERIOD_S
-        from .report.video import write_video
-
-        write_video(out / "harvest.mp4", result.frames, fps=1.0 / VIDEO_PERIOD_S)
-        video_name = "harvest.mp4"
-    write_report(summary, out, video_name)
-    return summary
 
 
 def echo_summary(summary: dict[str, Any], out: str) -> None:
@@ -131,64 +89,3 @@ def eval_cmd(beds: int, min_mushrooms: int, max_mushrooms: int, singles: bool, s
                "eval.png")
 
 
-def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool = False, min_mushrooms: int = 5,
-                  max_mushrooms: int = 12, workers: int | None = None,
-                  echo: Any = None) -> dict[str, Any]:
-    """Harvest ``beds`` generated beds (bed b: seed ``seed * 1000 + b``, true parameters perturbed with
-    the same seed); write each bed's run folder, ``eval.json`` and ``eval.png`` under ``root``."""
-    import numpy as np
-
-    from .report.harvest import plot_eval, write_json
-
-    rng = np.random.default_rng(seed)
-    per_bed = []
-    for b in range(beds):
-        n = 1 if singles else int(rng.integers(min_mushrooms, max_mushrooms + 1))
-        bed_seed = seed * 1000 + b
-        scene = generate_bed(n, bed_seed, cluster_probability=0.0) if singles else generate_bed(n, bed_seed)
-        folder = root / f"bed_{b:03d}"
-        folder.mkdir(parents=True, exist_ok=True)
-        scene.save(folder / "bed.yaml")
-        summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}")
-        summary["bed"] = b
-        per_bed.append(summary)
-        if echo is not None:
-            echo(summary, folder)
-    agg = aggregate(per_bed)
-    agg.update({"beds": beds, "seed": seed, "singles": singles, "samples": cfg.mppi.samples,
-                "horizon": cfg.mppi.horizon, "detector": cfg.harvest.detector, "engine": cfg.mppi.engine})
-    write_json(root / "eval.json", agg)
-    plot_eval(per_bed, root / "eval.png")
-    return agg
-
-
-def aggregate(per_bed: list[dict[str, Any]]) -> dict[str, Any]:
-    """Totals over beds: rates per mushroom, collateral per neighbour, mean time per harvested mushroom."""
-    ms = [m for b in per_bed for m in b["mushrooms"]]
-    n = len(ms)
-    harvested = sum(m["harvested"] for m in ms)
-    neighbours = sum(max(len(b["mushrooms"]) - 1, 0) for b in per_bed)
-    collateral = sum(b["collateral_detached"] for b in per_bed)
-    split: dict[str, float] = {}
-    robot = compute = 0.0
-    for b in per_bed:
-        h = max(b["harvested"], 1)
-        t = b["time_per_mushroom_s"]
-        robot += t["robot_motion"] * h
-        compute += t["computation"] * h
-        for k, v in t["split"].items():
-            split[k] = split.get(k, 0.0) + v * h
-    hv = max(harvested, 1)
-    return {
-        "mushrooms": n, "harvested": harvested,
-        "success_rate": sum(m["harvested"] and not m["bruised"] for m in ms) / n if n else 0.0,
-        "harvest_rate": harvested / n if n else 0.0,
-        "bruise_rate": sum(m["bruised"] for m in ms) / n if n else 0.0,
-        "collateral_detached": collateral, "neighbours": neighbours,
-        "collateral_rate": collateral / neighbours if neighbours else 0.0,
-        "time_per_mushroom_s": {"computation": compute / hv, "robot_motion": robot / hv,
-                                "total": (compute + robot) / hv, "split": {k: v / hv for k, v in split.items()}},
-        "wall_s": sum(b["wall_s"] for b in per_bed),
-        "per_bed": [{k: b[k] for k in ("bed", "success_rate", "harvested", "collateral_detached", "wall_s")}
-                    | {"mushrooms": len(b["mushrooms"])} for b in per_bed],
-    }
