@@ -238,8 +238,9 @@ class MppiConfig:
            "to 0.8 N and the real cap slid out (a single bed that 20 harvests)", -1, 10000)
     time_limit_s: float = _field(1.4, "length of the planned maneuver in master time (s)", 0.0, 600.0)
     workers: int = _field(0, "rollout worker processes (PyBullet) or threads (MuJoCo); 0 = one per CPU core", -1, 256)
-    engine: str = _field("pybullet", "physics engine of the planner's master and rollouts (the real world of the "
-                         "harvesting loop is always PyBullet's Panda)", choices=("pybullet", "mujoco"))
+    engine: str = _field("mujoco", "physics engine of the planner's master and rollouts (the real world of the "
+                         "harvesting loop is always PyBullet's Panda); MuJoCo's plans are ~14x faster and harvested "
+                         "as many on the same beds (README, \"Two engines\")", choices=("pybullet", "mujoco"))
     rollout_physics_dt_s: float = _field(
         0.002, "physics time step of the sampling rollouts (s); the master (the plan) always steps at "
                "sim.physics_dt_s. 0 = the master's step", 0.0, 0.1, lo_open=False)

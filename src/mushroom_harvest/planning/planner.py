@@ -118,7 +118,8 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
     master = make_master(engine, sub, target_id, cfg, nworkers)
     if video_every and engine != "pybullet":
         master.close()
-        raise ConfigError(f"--video renders the PyBullet master; with --engine {engine} plan without it")
+        raise ConfigError(f"--video renders the PyBullet master: add --engine pybullet (planning in {engine}, "
+                          "plan without --video)")
     opts = PlanOptions(seed=seed, workers=nworkers, progress=progress, video_every=video_every, camera=camera,
                        run_full=run_full, stop_after_detach_s=stop_after_detach_s)
     try:
