@@ -277,7 +277,7 @@ class RolloutTimes:
 
 @dataclass
 class UprootEnv:
-    """The ``RolloutEnv`` of the uprooting task over a master ``UprootSim``."""
+    """The ``RolloutEnv`` of the uprooting task over a master of either engine (``UprootMaster``)."""
 
     master: Any                 # an UprootMaster; its ``yield_stress_Pa`` weighs C_stress
     pool: Any = None            # a worker pool with ``run(actions) -> (quantities, timing)``, or None
