@@ -26,6 +26,14 @@ def top_down(position_tcp: np.ndarray, yaw_rad: float = 0.0) -> Pose:
     return Pose(flange, rot.as_quat())
 
 
+def z_axis(q: np.ndarray) -> np.ndarray:
+    """The rotated z axis of quaternions [x, y, z, w] (..., 4), batched: the third column of the
+    rotation matrix (no scipy ``Rotation`` object: ~16 us each, and this runs every control step
+    of every rollout)."""
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    return np.stack([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
+
+
 def tcp_of(flange: Pose) -> np.ndarray:
     """The TCP of a flange pose."""
-    return flange.position + TCP_OFFSET_M * Rotation.from_quat(flange.orientation).apply([0.0, 0.0, 1.0])
+    return flange.position + TCP_OFFSET_M * z_axis(flange.orientation)

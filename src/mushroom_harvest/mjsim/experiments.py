@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ..config import Config
 from ..mushroom.loads import LoadResponse
-from ..mushroom.model import RootSection
+from ..mushroom.model import root_stress
 from ..scene import Bed, MushroomSpec, Scene
 from .model import build_uproot_model, hold_timeconst_s
 
@@ -38,7 +38,6 @@ def ramp_load(spec: MushroomSpec, cfg: Config, mode: str, peak: float, duration_
     mi = um.mushrooms[0]
     stem = model.body("stem_0").id
     mat = centred.material_config(cfg.mushroom)
-    sec = RootSection(centred.stem_diameter)
     props = centred.mass_properties(mat)
     cap_com = centred.mass_properties(mat, "cap").com_m
     n = round(duration_s / cfg.sim.physics_dt_s)
@@ -66,11 +65,8 @@ def ramp_load(spec: MushroomSpec, cfg: Config, mode: str, peak: float, duration_
         mujoco.mj_step(model, data)
         q = data.qpos[mi.chain_qpos:mi.chain_qpos + 4]
         spring = mi.kp * (q - mi.rest)
-        axial = spring[0] / sec.area_m2
-        bend = np.hypot(spring[1], spring[2]) * sec.fibre_m / sec.second_moment_m4
-        tau = abs(spring[3]) * sec.fibre_m / sec.polar_moment_m4
-        sigma_x = max(axial + bend, 0.0)
-        loads[i], resp[i], vm[i] = load, q[j] - mi.rest[j], np.sqrt(sigma_x**2 + 3.0 * tau**2)
+        stress = root_stress(spring[0], np.hypot(spring[1], spring[2]), spring[3], centred.stem_diameter)[3]
+        loads[i], resp[i], vm[i] = load, q[j] - mi.rest[j], float(stress)
         if vm[i] > mat.yield_stress_Pa:
             detach = i
             break

@@ -40,7 +40,7 @@ from mujoco import rollout as mj_rollout
 from scipy.spatial.transform import Rotation
 
 from ..config import Config, ConfigError
-from ..hand import TCP_OFFSET_M, top_down
+from ..hand import TCP_OFFSET_M, top_down, z_axis
 from ..mushroom.model import RootSection
 from ..scene import Scene
 from ..task import (
@@ -80,12 +80,6 @@ def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     small = angle < 1e-6
     scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
     return np.concatenate([v * scale, np.cos(half)], axis=-1)
-
-
-def _z_axis(q: np.ndarray) -> np.ndarray:
-    """The rotated z axis of quaternions [x, y, z, w] (..., 4)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack([2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
 
 
 @dataclass
@@ -209,6 +203,20 @@ class MjUprootSim:
     def bed_apex_z(self) -> float:
         return float(self.spec.apex[2])
 
+    def _stem_frame(self, i: int, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Root point, stem axis (world) and stem axis in the bed frame of mushroom ``i`` from its
+        six chain coordinates ``b`` (..., 6): slides x y z, then Rx(a) Ry(b) Rz(c) (MuJoCo's order)."""
+        ca, sa, cb, sb = np.cos(b[..., 3]), np.sin(b[..., 3]), np.cos(b[..., 4]), np.sin(b[..., 4])
+        axis_local = np.stack([sb, -sa * cb, ca * cb], axis=-1)
+        R = self._base_R[i]
+        return self._base_pos[i] + b[..., 0:3] @ R.T, axis_local @ R.T, axis_local
+
+    def _stress_parts(self, i: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Axial, bending and torsion share (sqrt(3) tau) of eq. 2 for root ``i`` at joints ``q`` (..., 4)."""
+        spring = self._kp[i] * (q - self._rest[i])
+        return (spring[..., 0] / self._area[i], np.hypot(spring[..., 1], spring[..., 2]) * self._c_over_i[i],
+                np.sqrt(3.0) * np.abs(spring[..., 3]) * self._c_over_j[i])
+
     # -- controls
     def _flange_path(self, actions: np.ndarray, n_sub: int) -> tuple[np.ndarray, ...]:
         """Flange targets of every physics step (K, T n_sub, 3) and (K, T n_sub, 4 wxyz), the grip
@@ -227,7 +235,7 @@ class MjUprootSim:
         quats[:, 0] = self.target_quat
         for t in range(horizon):
             quats[:, t + 1] = _quat_mul(turn[:, t], quats[:, t])
-        z = _z_axis(quats)
+        z = z_axis(quats)
         # the TCP moves by v dt while the hand turns about it: the flange by v dt + TCP (z_t - z_(t+1))
         moves = twists[..., :3] * dt + TCP_OFFSET_M * (z[:, :-1] - z[:, 1:])
         poses = np.concatenate([np.broadcast_to(self.target_pos, (k, 1, 3)),
@@ -277,7 +285,7 @@ class MjUprootSim:
         """Roll ``control`` (K, N, ncontrol) out from ``start`` with the failure scheme (module
         docstring); the controls of released roots are switched off in place. ``datas``: one
         MjData per thread (the rollout pool's threads, or one for the master)."""
-        pool = self._pool if len(datas) == self.threads and datas is self._roll_datas else self._master_pool
+        pool = self._pool if datas is self._roll_datas else self._master_pool
         t0 = time.perf_counter()
         k, nsteps = control.shape[:2]
         states, sens = pool.rollout(um.model, datas, start[None], control, control_spec=CONTROL_SPEC)
@@ -342,23 +350,14 @@ class MjUprootSim:
         hand_pos = st[..., self._hand:self._hand + 3]
         hand_wxyz = st[..., self._hand + 3:self._hand + 7]
         hand_xyzw = hand_wxyz[..., [1, 2, 3, 0]]
-        out[..., TCP] = hand_pos + TCP_OFFSET_M * _z_axis(hand_xyzw)
+        out[..., TCP] = hand_pos + TCP_OFFSET_M * z_axis(hand_xyzw)
         i = self.index
-        b = st[..., self._base[i]]                                             # x y z a b c
-        ca, sa, cb, sb = np.cos(b[..., 3]), np.sin(b[..., 3]), np.cos(b[..., 4]), np.sin(b[..., 4])
-        axis_local = np.stack([sb, -sa * cb, ca * cb], axis=-1)
-        R = self._base_R[i]
-        origin = self._base_pos[i] + b[..., 0:3] @ R.T
-        axis = axis_local @ R.T
+        origin, axis, axis_local = self._stem_frame(i, st[..., self._base[i]])
         out[..., CAP] = origin + self._grip_height * axis
         out[..., Q["grip_N"]] = traj.touch[:, ends].sum(axis=-1)
         fs = traj.fail_step[:, i]
         attached = ((fs[:, None] < 0) | (fs[:, None] > ends[None, :])) & self.attached_all[i]
-        q = st[..., self._chain[i]]
-        spring = self._kp[i] * (q - self._rest[i])
-        axial = spring[..., 0] / self._area[i]
-        bend = np.hypot(spring[..., 1], spring[..., 2]) * self._c_over_i[i]
-        tors = np.sqrt(3.0) * np.abs(spring[..., 3]) * self._c_over_j[i]
+        axial, bend, tors = self._stress_parts(i, st[..., self._chain[i]])
         out[..., Q["von_mises_Pa"]] = np.where(attached, traj.von_mises[:, ends, i], 0.0)
         out[..., Q["attached"]] = attached
         out[..., Q["axial_Pa"]] = np.where(attached, axial, 0.0)
@@ -415,16 +414,11 @@ class MjUprootSim:
         for i in np.flatnonzero(traj.fail_step[0] >= 0):
             s = int(traj.fail_step[0, i])
             st = traj.states[0, s]
-            spring = self._kp[i] * (st[self._chain[i]] - self._rest[i])
-            axial = spring[0] / self._area[i]
-            bend = float(np.hypot(spring[1], spring[2]) * self._c_over_i[i])
-            tors = float(np.sqrt(3.0) * abs(spring[3]) * self._c_over_j[i])
-            b = st[self._base[i]]
-            axis_local = np.array([np.sin(b[4]), -np.sin(b[3]) * np.cos(b[4]), np.cos(b[3]) * np.cos(b[4])])
-            R = self._base_R[i]
+            axial, bend, tors = (float(v) for v in self._stress_parts(i, st[self._chain[i]]))
+            origin, axis, axis_local = self._stem_frame(i, st[self._base[i]])
             spec = um.mushrooms[i].spec
-            apex = self._base_pos[i] + R @ b[0:3] + (spec.stem_height + spec.cap_height) * (R @ axis_local)
-            self.failures[i] = FailureRecord(float(st[0]), float(axial), bend, tors, float(traj.von_mises[0, s, i]),
+            apex = origin + (spec.stem_height + spec.cap_height) * axis
+            self.failures[i] = FailureRecord(float(st[0]), axial, bend, tors, float(traj.von_mises[0, s, i]),
                                              float(np.degrees(np.arccos(np.clip(axis_local[2], -1, 1)))),
                                              float(apex[2] - spec.apex[2]))
             self.attached_all[i] = False
@@ -470,12 +464,11 @@ class MjUprootSim:
 
     def apexes(self) -> np.ndarray:
         """Every mushroom's cap apex now, (n, 3), world frame."""
-        b = self.physics[self._base]                                       # (n, 6)
-        ca, sa, cb, sb = np.cos(b[:, 3]), np.sin(b[:, 3]), np.cos(b[:, 4]), np.sin(b[:, 4])
-        axis = np.einsum("nij,nj->ni", self._base_R, np.stack([sb, -sa * cb, ca * cb], axis=-1))
-        origin = self._base_pos + np.einsum("nij,nj->ni", self._base_R, b[:, 0:3])
-        heights = np.array([m.stem_height + m.cap_height for m in self.scene.mushrooms])
-        return origin + heights[:, None] * axis
+        out = []
+        for i, m in enumerate(self.scene.mushrooms):
+            origin, axis, _ = self._stem_frame(i, self.physics[self._base[i]])
+            out.append(origin + (m.stem_height + m.cap_height) * axis)
+        return np.array(out)
 
     def save(self) -> MjState:
         return MjState(self.physics.copy(), self.twist.copy(), self.target_pos.copy(), self.target_quat.copy(),
