@@ -73,24 +73,28 @@ def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
     there") and say it was loose, and must never name one already in the bin."""
     from types import SimpleNamespace
 
-    from mushroom_harvest.pipeline import Pick, _judge, _truth_of
-    from mushroom_harvest.robot.world import RealWorld
+    from mushroom_harvest.pipeline import TRUTH_MATCH_M, Pick, _judge
+    from mushroom_harvest.robot.world import RealWorld, TruthRecord
 
     def judged(world: RealWorld, mushroom_id: int, before: dict[int, bool]) -> Pick:
         pick = Pick(index=1, detections=1, true_id=mushroom_id)
-        log = SimpleNamespace(peak_grip_N={mushroom_id: 2.0}, max_tracking_error_rad=0.0, detached=[])
-        _judge(world, pick, log, before, CFG)
+        log = SimpleNamespace(max_tracking_error_rad=0.0)
+        _judge(world, pick, log, TruthRecord(peak_grip_N={mushroom_id: 2.0}), before, CFG)
         return pick
 
     bed = generate_bed(2, 4, cluster_probability=0.0)
-    with RealWorld(bed, CFG) as world:
+    with RealWorld(bed, CFG) as world, world.judging():
         a, b = world.sim.mushrooms
-        assert _truth_of(world, a.apex()) == a.spec.id and _truth_of(world, b.apex()) == b.spec.id
+
+        def truth_of(apex: np.ndarray) -> int | None:
+            return world.truth_of(apex, TRUTH_MATCH_M)
+
+        assert truth_of(a.apex()) == a.spec.id and truth_of(b.apex()) == b.spec.id
         a.detach()
         world.sim.settle(0.3)
         assert not world.attached(a.spec.id) and not world.in_bin(a.spec.id)
-        assert _truth_of(world, a.apex()) == a.spec.id          # loose in the bed: still itself
-        assert _truth_of(world, a.apex() + np.array([0.05, 0.0, 0.0])) in (None, b.spec.id)
+        assert truth_of(a.apex()) == a.spec.id          # loose in the bed: still itself
+        assert truth_of(a.apex() + np.array([0.05, 0.0, 0.0])) in (None, b.spec.id)
         loose_before = {a.spec.id: False, b.spec.id: True}
         assert judged(world, a.spec.id, {a.spec.id: True, b.spec.id: True}).status == "lost"   # its own pick
         missed = judged(world, a.spec.id, loose_before)     # a later pick that left it lying
@@ -100,7 +104,7 @@ def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
         assert world.in_bin(a.spec.id)
         binned = judged(world, a.spec.id, loose_before)
         assert binned.status == "harvested" and "lying loose" in binned.reason
-        assert _truth_of(world, a.apex()) is None                # binned: no longer a target
+        assert truth_of(a.apex()) is None                # binned: no longer a target
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
@@ -133,3 +137,40 @@ def test_a_root_that_cannot_fail_is_tried_max_attempts_times_then_skipped(tmp_pa
     assert [p["status"] for p in s["pick_log"]] == ["plan failed", "plan failed"]
     assert s["end_reason"] == "only skipped mushrooms left"
     assert s["mushrooms"][0]["attempts"] == 2 and not s["mushrooms"][0]["harvested"]
+
+
+@pytest.mark.slow
+def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_path) -> None:
+    """SIGTERM (what a process manager sends) after the first pick: one line, exit code 143, no
+    traceback; the summary, the pick log and the report hold the finished pick; ``--resume`` replays
+    it into a fresh world (checked against the record) and finishes the bed."""
+    import signal
+    import time
+
+    bed, run = tmp_path / "bed.yaml", tmp_path / "run"
+    generate_bed(2, 5).save(bed)
+    (tmp_path / "cfg.yaml").write_text("mppi: {samples: 16, horizon: 10}\n")
+    cmd = [sys.executable, "-m", "mushroom_harvest.cli", "harvest", "--scene", str(bed), "--config",
+           str(tmp_path / "cfg.yaml"), "--seed", "1", "--workers", "1", "--no-video", "--out", str(run)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (run / "resume.json").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM
+    assert "Traceback" not in err and "Error" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("stopped by SIGTERM") and f"--resume {run}" in last
+    stopped = json.loads((run / "summary.json").read_text())
+    assert stopped["picks"] == 1 and stopped["end_reason"].startswith("interrupted")
+    assert stopped["pick_log"][0]["status"] == "harvested" and stopped["harvested"] == 1
+    assert "Pick 1" in (run / "report.html").read_text()
+    r = subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", "harvest", "--resume", str(run),
+                        "--workers", "1", "--no-video"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    done = json.loads((run / "summary.json").read_text())
+    assert done["harvested"] == 2 and done["end_reason"] == "no mushroom left to pick"
+    assert done["pick_log"][0] == stopped["pick_log"][0]
+    assert done["wall_s"] > stopped["wall_s"]

@@ -125,8 +125,8 @@ def test_true_parameters_are_drawn_within_the_spreads_and_seeded() -> None:
     e = np.array([s.material["young_modulus_Pa"] for s in a.mushrooms]) / m.young_modulus_Pa
     y = np.array([s.material["yield_stress_Pa"] for s in a.mushrooms]) / m.yield_stress_Pa
     mu = np.array([s.material["cap_lateral_friction"] for s in a.mushrooms]) - m.cap_lateral_friction
-    assert (np.abs(e - 1) <= h.stiffness_spread).all() and (np.abs(y - 1) <= h.yield_spread).all()
-    assert (np.abs(mu) <= h.friction_spread + 1e-12).all() and np.std(e) > 0.01
+    assert (np.abs(e - 1) <= h.world_stiffness_spread).all() and (np.abs(y - 1) <= h.world_yield_spread).all()
+    assert (np.abs(mu) <= h.world_friction_spread + 1e-12).all() and np.std(e) > 0.01
     assert a == b and a != c
 
 
@@ -140,4 +140,5 @@ def test_arm_tracks_a_timed_trajectory_with_the_hand_on_its_flange() -> None:
         world.run(t, q, qd, None)
         world.settle(0.2)
         assert np.linalg.norm(world.gripper.tcp() - goal_tcp) < 1e-3
-        assert world.attached(0)
+        with world.judging():
+            assert world.attached(0)

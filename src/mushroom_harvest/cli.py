@@ -6,6 +6,7 @@ is a ``ConfigError`` printed as one line with a non-zero exit code, never a trac
 
 from __future__ import annotations
 
+import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -133,9 +134,10 @@ def demo_cmd(out: str, samples: int | None, seed: int, video: bool, engine: str 
     Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome)
     and OUT/harvest.mp4 (the real-world run)."""
     from .evaluate import demo_scene, run_harvest
-    from .harvest_commands import configured, echo_summary
+    from .harvest_commands import configured, echo_summary, note_stop_hint
 
     cfg = configured(None, samples, None, engine)
+    note_stop_hint(out, True)
     summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo")
     echo_summary(summary, out)
 
@@ -168,8 +170,22 @@ from .perception.detect import detect_cmd  # noqa: E402
 cli.add_command(detect_cmd)
 
 
+_STOPPED_BY: list[int] = []
+
+
+def _stop(signum: int, _frame: Any) -> None:
+    """SIGTERM (what a process manager sends) stops a run as Ctrl-C does."""
+    _STOPPED_BY.append(signum)
+    signal.signal(signum, signal.SIG_IGN)   # once is enough: the run is already stopping
+    raise KeyboardInterrupt
+
+
 def main() -> None:
-    """Entry point: one clear line and exit code 2 for any malformed input."""
+    """Entry point: one clear line and exit code 2 for any malformed input; Ctrl-C and SIGTERM stop
+    a run with one line (and exit code 128 + the signal's number), its records kept."""
+    from .harvest_commands import STOP_HINT
+
+    signal.signal(signal.SIGTERM, _stop)
     try:
         cli.main(standalone_mode=False)
     except ConfigError as exc:
@@ -178,9 +194,11 @@ def main() -> None:
     except WorkerError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)
-    except click.exceptions.Abort:
-        click.echo("aborted", err=True)
-        sys.exit(130)
+    except (click.exceptions.Abort, KeyboardInterrupt):
+        signum = _STOPPED_BY[0] if _STOPPED_BY else int(signal.SIGINT)
+        click.echo(f"stopped by {signal.Signals(signum).name}" + (f": {STOP_HINT[0]}" if STOP_HINT else ""),
+                   err=True)
+        sys.exit(128 + signum)
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)

@@ -415,15 +415,23 @@ class PerceptionConfig(Sectioned):
 class HarvestConfig:
     """The harvesting loop (Algorithm 1): the "real world" cell, the arm's motions and the loop's rules.
 
-    The real world's mushrooms carry *true* material values drawn uniformly around the configured
-    (identified) ones; the planner only ever sees the configured values."""
+    Two spreads of each material value, kept apart: the one the planner *assumes* (``*_spread``: its
+    robust worst cases, ``plan_yield_factor`` and the fragile neighbours are made from them) and the
+    one the real world *draws* its true values from (``world_*_spread``). By default they are equal
+    (the planner knows how much mushrooms vary); widen the world's to test the loop beyond what the
+    planner assumes. A value a bed file gives for a mushroom is its truth and is never redrawn."""
 
-    stiffness_spread: float = _field(0.2, "true E of each mushroom: configured E x U(1 - s, 1 + s)", 0.0, 0.9,
-                                     lo_open=False)
-    yield_spread: float = _field(0.2, "true S_y of each mushroom: configured S_y x U(1 - s, 1 + s)", 0.0, 0.9,
-                                 lo_open=False)
-    friction_spread: float = _field(0.05, "true cap friction: configured value + U(-s, s)", 0.0, 1.0,
+    stiffness_spread: float = _field(0.2, "assumed spread of E: the planner's worst cases span configured E x "
+                                          "(1 -+ s)", 0.0, 0.9, lo_open=False)
+    yield_spread: float = _field(0.2, "assumed spread of S_y: configured S_y x (1 -+ s)", 0.0, 0.9, lo_open=False)
+    friction_spread: float = _field(0.05, "assumed spread of the cap friction: configured value -+ s", 0.0, 1.0,
                                     lo_open=False)
+    world_stiffness_spread: float = _field(0.2, "the real world's true E of each mushroom: configured E x "
+                                                "U(1 - s, 1 + s)", 0.0, 0.9, lo_open=False)
+    world_yield_spread: float = _field(0.2, "the real world's true S_y: configured S_y x U(1 - s, 1 + s)",
+                                       0.0, 0.9, lo_open=False)
+    world_friction_spread: float = _field(0.05, "the real world's true cap friction: configured value + U(-s, s)",
+                                          0.0, 1.0, lo_open=False)
     plan_yield_factor: float = _field(
         1.5, "robust planning: the master's S_y is the configured one times this, so that a plan tears out the "
              "strongest, softest root of the spread: (1 + yield_spread) / (1 - stiffness_spread) = 1.5", 0.0, 10.0)

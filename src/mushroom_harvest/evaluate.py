@@ -5,6 +5,7 @@ with a live status line and its run folder (``run_harvest``), many generated bed
 
 from __future__ import annotations
 
+import json
 import time
 from importlib import resources
 from pathlib import Path
@@ -22,16 +23,18 @@ def demo_scene() -> Scene:
         return load_scene(path)
 
 
-def run_harvest(scene: Scene, cfg: Config, out: Path, seed: int, video: bool, workers: int | None,
-                label: str = "harvest") -> dict[str, Any]:
-    """The loop with a live status line; writes summary.json, report.html, harvest.mp4 into ``out``."""
+def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, video: bool, workers: int | None,
+                label: str = "harvest", resume: bool = False) -> dict[str, Any]:
+    """The loop with a live status line; writes summary.json and report.html into ``out`` after every
+    pick, harvest.mp4 at the end. ``resume``: continue the run recorded in ``out`` (``scene`` and
+    ``cfg`` are then the record's, and None is fine)."""
     from rich.console import Console
 
-    from .pipeline import harvest
-    from .report.harvest import write_json, write_report
+    from .pipeline import harvest, resume_harvest, write_atomic
+    from .report.harvest import report_html
 
     out.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True)
+    console = Console(stderr=True, log_path=False)
     t0 = time.perf_counter()
     with console.status(f"[bold]{label}: starting") as status:
         def note(msg: str) -> None:
@@ -39,19 +42,20 @@ def run_harvest(scene: Scene, cfg: Config, out: Path, seed: int, video: bool, wo
             if msg.endswith(("harvested", "not detached", "lost")) or "unreachable" in msg:
                 console.log(msg)
 
-        result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers)
-    summary = result.summary()
-    summary["seed"] = seed
-    summary["engine"] = cfg.mppi.engine
-    write_json(out / "summary.json", summary)
+        if resume:
+            result = resume_harvest(out, progress=note, workers=workers)
+        else:
+            assert scene is not None and cfg is not None
+            result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers)
+    summary = json.loads((out / "summary.json").read_text())   # the loop's last record of the run
     video_name = None
-    if video and result.frames:
+    if result.frames:
         from .pipeline import VIDEO_PERIOD_S
         from .report.video import write_video
 
         write_video(out / "harvest.mp4", result.frames, fps=1.0 / VIDEO_PERIOD_S)
         video_name = "harvest.mp4"
-    write_report(summary, out, video_name)
+        write_atomic(out / "report.html", report_html(summary, video_name))
     return summary
 
 

@@ -54,16 +54,43 @@ def common(f: Callable[..., Any]) -> Callable[..., Any]:
     return f
 
 
+#: What the command line says, besides "stopped", when a run is stopped early (set by the command).
+STOP_HINT: list[str] = []
+
+
+def note_stop_hint(out: str, resumable: bool) -> None:
+    STOP_HINT[:] = [f"the finished picks' records are in {out}/ (summary.json, report.html)"
+                    + (f"; continue with: mushroom-harvest harvest --resume {out}" if resumable else "")]
+
+
 @click.command("harvest")
-@click.option("--scene", "scene_path", type=click.Path(dir_okay=False), required=True, help="bed file (.yaml/.json)")
+@click.option("--scene", "scene_path", type=click.Path(dir_okay=False), default=None, help="bed file (.yaml/.json)")
 @click.option("--video/--no-video", default=True, show_default=True, help="render the real-world run")
 @common
-@click.option("--out", type=click.Path(file_okay=False), required=True)
-def harvest_cmd(scene_path: str, video: bool, seed: int, samples: int | None, detector: str | None,
-                workers: int | None, config_path: str | None, engine: str | None, out: str) -> None:
-    """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left."""
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="run folder (required with --scene)")
+@click.option("--resume", "resume_dir", type=click.Path(file_okay=False, exists=True), default=None,
+              help="continue the interrupted run in this folder (its bed, configuration and seed)")
+def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | None, detector: str | None,
+                workers: int | None, config_path: str | None, engine: str | None, out: str | None,
+                resume_dir: str | None) -> None:
+    """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left.
+
+    The summary, the report and a resume record are written after every pick: a run stopped with
+    Ctrl-C or SIGTERM keeps what it did, and --resume DIR continues it."""
+    if resume_dir is not None:
+        if scene_path is not None or config_path is not None or out not in (None, resume_dir):
+            raise ConfigError("--resume continues a run with its own bed, configuration and folder: "
+                              "give it without --scene, --config or another --out")
+        note_stop_hint(resume_dir, True)
+        summary = run_harvest(None, None, Path(resume_dir), seed, video, workers, resume=True)
+        echo_summary(summary, resume_dir)
+        return
+    if scene_path is None or out is None:
+        raise ConfigError("harvest needs --scene and --out (or --resume DIR)")
     cfg = configured(config_path, samples, detector, engine)
-    summary = run_harvest(load_scene(scene_path), cfg, Path(out), seed, video, workers)
+    scene = load_scene(scene_path)
+    note_stop_hint(out, True)
+    summary = run_harvest(scene, cfg, Path(out), seed, video, workers)
     echo_summary(summary, out)
 
 
@@ -81,6 +108,7 @@ def eval_cmd(beds: int, min_mushrooms: int, max_mushrooms: int, singles: bool, s
     if min_mushrooms > max_mushrooms:
         raise ConfigError(f"--min-mushrooms {min_mushrooms} > --max-mushrooms {max_mushrooms}")
     cfg = configured(config_path, samples, detector, engine)
+    STOP_HINT[:] = [f"the finished beds' run folders are in {out}/"]
     agg = evaluate_beds(cfg, beds, seed, Path(out), singles, min_mushrooms, max_mushrooms, workers,
                         lambda summary, folder: echo_summary(summary, str(folder)))
     click.echo(f"{agg['mushrooms']} mushrooms on {beds} beds: success {agg['success_rate']:.1%}, harvested "

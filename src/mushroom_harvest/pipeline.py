@@ -7,27 +7,42 @@
         master sim <- scene from the estimates (Real2Sim)           HarvestLoop.plan         (l. 7)
         waypoints <- MPPI uprooting plan in the master                (planning.plan_uprooting) (l. 8)
         trajectory <- IK + RRT-Connect                                (motion.pick_segments)  (l. 9)
-        execute in the "real world"                                 HarvestLoop.execute      (l. 10)
+        execute in the "real world", sensing the outcome            HarvestLoop.execute      (l. 10)
         judge the pick (ground truth, never used to plan)           HarvestLoop.judge
 
-``RunRecorder`` owns the run folder's files (each pick's scan, grasps, plan and outcome).
+``RunRecorder`` owns the run folder's files (each pick's scan, grasps, plan, outcome and the
+executed motion; after every pick the summary, the report and the record ``resume.json`` that
+``harvest --resume`` continues an interrupted run from).
 
-The robot knows only what it perceives. Its bookkeeping of attempts is by place: a detection
-within ``SAME_PLACE_M`` (in x, y) of an earlier target is the same mushroom. Rule for failures: a
-mushroom that is still standing after a pick is tried again on a later pass, up to
-``harvest.max_attempts`` picks in all, planned against an S_y ``harvest.retry_yield_gain`` higher
-for each pick there whose root held (a real robot sees that too: the cap did not come up); a
-place whose pick could not be planned or executed (no IK, no collision-free path, the plan did
-not detach it, the mushroom was lost on the way) counts as an attempt too; a place that has used
-its attempts is skipped. The loop ends when no detection is left that is not skipped, or after
-``harvest.max_picks`` picks.
+The robot knows only what it senses. Its picture of the bed is the scan: the detections, and the
+casing at the height of the plane fitted to the fused cloud (the bed file's tray only aims the
+camera and bounds the fused region). Its picture of a pick's outcome is its own sensors (``Sensed``):
+after the lift, and again just before the drop, the hand holds a cap when its fingers stopped
+apart (``HELD_WIDTH_M``) with both fingertip sensors loaded (``TOUCH_N``). Its verdict:
+
+- held before the drop: **freed and held** (and dropped into the bin);
+- held after the lift but not before the drop: **freed and dropped** on the way;
+- not held after the lift: the next pass's scan decides: a mushroom still standing at the place
+  (apex within ``STANDING_DROP_M`` of the detected height) is **rooted**, otherwise it was freed
+  and dropped (and may lie loose in the bed, where a later scan can find it).
+
+Its bookkeeping of attempts is by place: a detection within ``SAME_PLACE_M`` (in x, y) of an
+earlier target is the same mushroom. Rule for failures: a mushroom that is still standing after a
+pick is tried again on a later pass, up to ``harvest.max_attempts`` picks in all, planned against an
+S_y ``harvest.retry_yield_gain`` higher for each pick there that the robot judged *rooted*; a place
+whose pick could not be planned or executed (no IK, no collision-free path, the plan did not detach
+it) counts as an attempt too; a place that has used its attempts is skipped. The loop ends when no
+detection is left that is not skipped, or after ``harvest.max_picks`` picks.
 
 Ground truth (which true mushroom a pick was aimed at, whether it reached the bin, the squeeze on
-each cap, collateral) is read from the real world only to *judge* the run, never to plan it.
+each cap at every physics step, collateral) is read from the real world only inside its
+``judging()`` block, by the judge, to *score* the run; the real world refuses it anywhere else.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,11 +52,18 @@ from typing import Any
 import numpy as np
 
 from .config import Config, ConfigError
-from .scene import Scene
+from .scene import Scene, scene_from_dict
 from .task import grasp_opening_m, grip_command_N, grip_point
 
 SAME_PLACE_M = 0.015
 TRUTH_MATCH_M = 0.03
+HELD_WIDTH_M = 0.005     # fingers closed on nothing come together; any cap (>= 20 mm) keeps them this far apart
+TOUCH_N = 0.1            # a fingertip sensor reading above this touches something
+STANDING_DROP_M = 0.01   # a mushroom seen at its place no more than this below its detected apex still stands
+VERDICTS = ("rooted", "freed and held", "freed and dropped")
+#: What the judge's outcome means in the robot's terms (to score the robot's own verdicts).
+VERDICT_OF_STATUS = {"harvested": "freed and held", "lost": "freed and dropped", "not detached": "rooted"}
+RESUME_FILE = "resume.json"
 VIDEO_PERIOD_S = 0.1
 #: The video's camera: (look-at point (m), distance (m), yaw, pitch (deg)); the bed, the Panda beside it
 #: (``harvest.arm_base_x_m`` = -0.55) and the bin (``drop_x_m``, ``drop_y_m``) all in one frame.
@@ -63,11 +85,15 @@ class Pick:
     reason: str = ""
     detached: bool = False
     harvested: bool = False
-    peak_grip_force_N: float = 0.0       # on the target's cap, the whole pick
+    place: int | None = None             # index of the target's place in the record of attempts
+    verdict: str = ""                    # the robot's own: rooted | freed and held | freed and dropped
+    sensed: dict[str, Any] = field(default_factory=dict)   # its readings after the lift and before the drop
+    peak_grip_force_N: float = 0.0       # on the target's cap, the whole pick, peak over physics steps
     collateral_detached: list[int] = field(default_factory=list)
     collateral_during: dict[int, str] = field(default_factory=dict)   # the segment each was torn out in
     disturbed: list[int] = field(default_factory=list)
-    grip_peaks_N: dict[int, float] = field(default_factory=dict)   # fingers on each true cap, the whole pick
+    grip_peaks_N: dict[int, float] = field(default_factory=dict)   # fingers on each true cap, peak per physics step
+    grip_over_f_safe_s: dict[int, float] = field(default_factory=dict)   # and the time each spent above f_safe
     max_tracking_error_rad: float = 0.0
     segments_s: dict[str, float] = field(default_factory=dict)   # duration of each executed segment
     uproot_stretch: float = 1.0          # time stretch the arm's limits forced on the plan's uproot
@@ -78,6 +104,14 @@ class Pick:
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Pick:
+        """A pick from ``to_json`` after a JSON round trip (which turns int keys into strings)."""
+        d = dict(data)
+        for key in ("grip_peaks_N", "grip_over_f_safe_s", "collateral_during"):
+            d[key] = {int(k): v for k, v in d.get(key, {}).items()}
+        return cls(**d)
 
 
 @dataclass
@@ -103,6 +137,7 @@ class HarvestResult:
         per = {k: round(v / max(harvested, 1), 3) for k, v in split.items()}
         robot = sum(p.robot_s for p in self.picks)
         compute = sum(v for k, v in split.items() if k != "execute_wall")
+        judged = [p for p in self.picks if p.verdict and p.status in VERDICT_OF_STATUS]
         return {
             "mushrooms": self.mushrooms,
             "collateral_detached": self.collateral_detached,
@@ -119,6 +154,10 @@ class HarvestResult:
                 "total": round((compute + robot) / max(harvested, 1), 3),
                 "split": per,
             },
+            "sensing": {   # the robot's own verdicts against the judge's
+                "verdicts": {v: sum(p.verdict == v for p in self.picks) for v in VERDICTS},
+                "judged": len(judged),
+                "agree": sum(VERDICT_OF_STATUS[p.status] == p.verdict for p in judged)},
             "pick_log": [p.to_json() for p in self.picks],
         }
 
@@ -131,26 +170,70 @@ def _same_place(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, video: bool = False,
-            progress: Progress | None = None, workers: int | None = None) -> HarvestResult:
-    """Run Algorithm 1 on ``scene`` (its materials perturbed to the true ones) until done."""
+            progress: Progress | None = None, workers: int | None = None, resume: bool = False) -> HarvestResult:
+    """Run Algorithm 1 on ``scene`` (its materials perturbed to the true ones) until done.
+
+    With ``out``, the summary, the report and the resume record are written after every pick, so an
+    interrupted run (KeyboardInterrupt, which the command line also raises on SIGTERM) leaves all
+    that its finished picks did; ``resume`` continues the run recorded in ``out`` (``resume_harvest``)."""
     wall0 = time.perf_counter()
     end_reason = "attempt limit reached"
     with HarvestLoop(scene, cfg, seed, RunRecorder(out), progress, workers, video) as loop:
-        while len(loop.picks) < cfg.harvest.max_picks:
-            scan, keep, t_scan = loop.perceive()                      # lines 2-4: scan, fuse, estimate
-            if not keep:
-                end_reason = "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
-                break
-            pick = loop.start_pick(scan, keep, t_scan)
-            choice = loop.choose(pick, scan, keep)                    # lines 5-6: grasps, target
-            if choice is None:
-                end_reason = "no grasp found for the remaining mushrooms"
-                break
-            motion = loop.plan(pick, choice)                          # lines 7-9: Real2Sim, MPPI, arm
-            if motion is None:
-                continue
-            loop.execute(pick, choice, motion)                        # line 10, then judge
-        return loop.result(end_reason, time.perf_counter() - wall0)
+        if resume:
+            wall0 -= loop.replay()
+        try:
+            while len(loop.picks) < cfg.harvest.max_picks:
+                scan, keep, t_scan = loop.perceive()                      # lines 2-4: scan, fuse, estimate
+                if not keep:
+                    end_reason = "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
+                    break
+                pick = loop.start_pick(scan, keep, t_scan)
+                choice = loop.choose(pick, scan, keep)                    # lines 5-6: grasps, target
+                if choice is None:
+                    end_reason = "no grasp found for the remaining mushrooms"
+                    break
+                motion = loop.plan(pick, choice)                          # lines 7-9: Real2Sim, MPPI, arm
+                if motion is not None:
+                    loop.execute(pick, choice, motion)                    # line 10, then judge
+                loop.checkpoint(time.perf_counter() - wall0)
+        except KeyboardInterrupt:
+            loop.interrupted(time.perf_counter() - wall0)
+            raise
+        result = loop.result(end_reason, time.perf_counter() - wall0)
+        loop.recorder.checkpoint(loop, result.summary())
+        return result
+
+
+def resume_harvest(out: Path, progress: Progress | None = None, workers: int | None = None) -> HarvestResult:
+    """Continue the run recorded in ``out`` (``resume.json``): the same bed, configuration and seed;
+    the finished picks' executed motions replayed into a fresh real world (checked against the
+    record), the loop's record of attempts restored, then the loop goes on from the next pass."""
+    record = read_resume(out)
+    scene = scene_from_dict(record["scene"], where=f"{out}/{RESUME_FILE}: scene")
+    cfg = Config.from_dict(record["config"], where=f"{out}/{RESUME_FILE}: config")
+    return harvest(scene, cfg, seed=int(record["seed"]), out=out, video=bool(record["video"]), progress=progress,
+                   workers=workers, resume=True)
+
+
+def read_resume(out: Path) -> dict[str, Any]:
+    path = Path(out) / RESUME_FILE
+    if not path.is_file():
+        raise ConfigError(f"{path}: no run record to resume (a harvest run folder has one after its first pick)")
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not a run record ({exc})") from None
+    if not isinstance(record, dict) or record.get("format") != 1:
+        raise ConfigError(f"{path}: not a run record of this version (format {record.get('format')!r})")
+    return record
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: a reader (or a run stopped
+    mid-write) sees the old file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 @dataclass
@@ -174,11 +257,56 @@ class Motion:
 
 
 class RunRecorder:
-    """Owns the run folder: every file a pick writes (scan, grasps, plan, outcome) goes through
-    here, into ``out/pick_NN/``, and is listed in the pick's ``files``; ``out`` None writes nothing."""
+    """Owns the run folder: every file a pick writes (scan, grasps, plan, outcome, the executed
+    motion) goes through here, into ``out/pick_NN/``, and is listed in the pick's ``files``; after
+    every pick, ``summary.json``, ``report.html`` and ``resume.json``; ``out`` None writes nothing."""
 
     def __init__(self, out: Path | None) -> None:
         self.out = out
+        self.summary: dict[str, Any] | None = None   # the last one written
+
+    def checkpoint(self, loop: HarvestLoop, summary: dict[str, Any], video: str | None = None) -> None:
+        """The run's summary, report and resume record as of the last finished pick (atomically)."""
+        from .report.harvest import report_html
+
+        summary.update({"seed": loop.seed, "engine": loop.cfg.mppi.engine})
+        self.summary = summary
+        if self.out is None:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_atomic(self.out / "summary.json", json.dumps(summary, indent=2, default=float))
+        write_atomic(self.out / "report.html", report_html(summary, video))
+        write_atomic(self.out / RESUME_FILE, json.dumps(loop.record(), indent=2, default=float))
+
+    def executed(self, pick: Pick, segments: list[Any]) -> None:
+        """The segments as the real world ran them (``pick_NN/executed.npz``), for a resume to replay."""
+        if self.out is None:
+            return
+        folder = self._folder(pick)
+        folder.mkdir(parents=True, exist_ok=True)
+        arrays: dict[str, np.ndarray] = {}
+        meta = []
+        for i, seg in enumerate(segments):
+            arrays[f"t_{i}"], arrays[f"q_{i}"], arrays[f"qd_{i}"] = seg.t, seg.q, seg.qd
+            if seg.grip_N is not None:
+                arrays[f"grip_{i}"] = np.asarray(seg.grip_N)
+            meta.append({"name": seg.name, "open_to_m": seg.open_to_m, "hold_s": seg.hold_s})
+        arrays["meta"] = np.array(json.dumps(meta))
+        tmp = folder / ".executed.tmp.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, folder / "executed.npz")
+        pick.files["executed"] = f"{folder.name}/executed.npz"
+
+    def load_executed(self, pick: Pick) -> list[Any]:
+        from .motion.trajectory import Segment
+
+        assert self.out is not None
+        path = self.out / pick.files["executed"]
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            return [Segment(m["name"], data[f"t_{i}"], data[f"q_{i}"], data[f"qd_{i}"],
+                            grip_N=data.get(f"grip_{i}", None),
+                            open_to_m=m["open_to_m"], hold_s=m["hold_s"]) for i, m in enumerate(meta)]
 
     def _folder(self, pick: Pick) -> Path:
         assert self.out is not None
@@ -220,23 +348,27 @@ class HarvestLoop:
         from .robot.world import RealWorld, perturb_materials
 
         self.scene, self.cfg, self.seed, self.recorder, self.video = scene, cfg, seed, recorder, video
+        self.cell = scene.bed          # the configured tray: it aims the camera and bounds the fused region
         self.note = progress or (lambda _msg: None)
         self.truth = perturb_materials(scene, cfg, seed)
         self.detector = make_detector(cfg.harvest.detector, cfg=cfg)
         seed_ompl(seed)
         self.picks: list[Pick] = []
+        self.finished = 0                                # picks whose records are complete
         self.tried: list[tuple[np.ndarray, int]] = []   # (place, attempts)
-        self.held_at: dict[int, int] = {}                # place index -> picks there whose root held
+        self.held_at: dict[int, int] = {}                # place index -> picks there the robot judged rooted
+        self.pending: list[tuple[int, np.ndarray]] = []  # (pick index, detected apex): verdict left to the rescan
         self.frames: list[np.ndarray] = []
         self.workers = cfg.mppi.workers if workers is None else workers
         self.world = RealWorld(self.truth, cfg)
         self._last_frame = -1.0
+        self._mushrooms: list[dict[str, Any]] = []       # the judge's per-mushroom verdicts at the last checkpoint
 
     def __enter__(self) -> HarvestLoop:
         from .perception.camera import SimulatedDepthCamera
         from .sim.render import OrbitCamera
 
-        self.camera = SimulatedDepthCamera(self.world.sim, self.cfg.perception,
+        self.camera = SimulatedDepthCamera(self.world.world, self.cfg.perception,
                                            seed=np.random.SeedSequence([self.seed, 11]))
         self.view = OrbitCamera(*VIDEO_VIEW, width=480, height=360)
         self.frame()
@@ -253,23 +385,38 @@ class HarvestLoop:
 
     # -- Algorithm 1 lines 2-4
     def perceive(self) -> tuple[Any, list[int], float]:
-        """Scan, fuse and estimate; the detections not at a place that has used its attempts."""
+        """Scan, fuse and estimate; settle the verdicts left to this scan; the detections not at a
+        place that has used its attempts."""
         from .perception.perceive import perceive
 
         k, h = len(self.picks), self.cfg.harvest
         self.note(f"pick {k + 1}: scanning")
         t0 = time.perf_counter()
-        scan = perceive(self.camera, self.scene.bed, self.cfg.perception, seed=self.seed * 1000 + k,
+        self.camera.reseed(np.random.SeedSequence([self.seed, 11, k]))
+        scan = perceive(self.camera, self.cell, self.cfg.perception, seed=self.seed * 1000 + k,
                         views=self.cfg.perception.scan.views)
+        self.settle_verdicts(scan.detections)
         keep = [i for i, d in enumerate(scan.detections)
                 if not any(_same_place(d.apex, place) and n >= h.max_attempts for place, n in self.tried)]
         return scan, keep, time.perf_counter() - t0
+
+    def settle_verdicts(self, detections: list[Any]) -> None:
+        """A pick that came up without its cap: rooted if the scan still sees a mushroom standing at
+        the place, freed and dropped if not."""
+        for index, apex in self.pending:
+            pick = self.picks[index]
+            standing = any(_same_place(d.apex, apex) and d.apex[2] > apex[2] - STANDING_DROP_M for d in detections)
+            pick.verdict = "rooted" if standing else "freed and dropped"
+            if standing and pick.place is not None:
+                self.held_at[pick.place] = self.held_at.get(pick.place, 0) + 1
+        self.pending = []
 
     def start_pick(self, scan: Any, keep: list[int], t_scan: float) -> Pick:
         pick = Pick(index=len(self.picks), detections=len(keep))
         self.picks.append(pick)
         pick.times_s["scan"] = t_scan
         self.recorder.scan(pick, scan, [scan.detections[i] for i in keep])
+        self.perceived = scan.perceived_bed(self.cell)
         return pick
 
     # -- lines 5-6
@@ -296,35 +443,37 @@ class HarvestLoop:
             self.tried.append((np.asarray(target.apex), 1))
         else:
             self.tried[place] = (self.tried[place][0], self.tried[place][1] + 1)
-        pick.true_id = _truth_of(self.world, target.apex)
+        pick.place = place
+        with self.world.judging():   # the judge notes the true mushroom aimed at (scoring only)
+            pick.true_id = self.world.truth_of(target.apex, TRUTH_MATCH_M)
         self.recorder.grasps(pick, scan, dets, grasps, selection)
         return Choice(dets, selection, place, self.held_at.get(place, 0))
 
     # -- lines 7-9
     def plan(self, pick: Pick, choice: Choice) -> Motion | None:
-        """Real2Sim, MPPI in the master, IK and RRT-Connect for the arm; None (and the pick's
-        status) where a step fails."""
+        """Real2Sim on the perceived bed, MPPI in the master, IK and RRT-Connect for the arm; None
+        (and the pick's status) where a step fails."""
         from .motion.pick import UprootPlan, grasp_yaw, pick_segments
         from .planning.planner import plan_uprooting
         from .real2sim import hand_yaw, scene_from_detections
         from .sim.arm import ArmModel, UnreachableError
 
-        cfg, h, k, world = self.cfg, self.cfg.harvest, pick.index, self.world
+        cfg, h, k, world, bed = self.cfg, self.cfg.harvest, pick.index, self.world, self.perceived
         index = choice.selection.mushroom_index
         # Real2Sim, with the yaw the arm can take nearest the grasp's (motion.pick.grasp_yaw)
         yaw = hand_yaw(choice.selection.grasp.orientation)
-        master = scene_from_detections(choice.dets, self.scene.bed, index, yaw)
+        master = scene_from_detections(choice.dets, bed, index, yaw)
         spec = master.mushrooms[index]
         # one model of the perceived cell for the yaw and the motion (the target's yaw about its
         # own axis does not change its collision cylinder)
-        with ArmModel(cfg, world.base, self.scene.bed, master.mushrooms) as model:
+        with ArmModel(cfg, world.base, bed, master.mushrooms) as model:
             try:
                 yaw = grasp_yaw(model, grip_point(spec), yaw, world.arm.q(), grasp_opening_m(spec), spec.id,
                                 h.approach_height_m)
             except UnreachableError as exc:
                 pick.status, pick.reason = "unreachable", str(exc)
                 return None
-            master = fragile_neighbours(scene_from_detections(choice.dets, self.scene.bed, index, yaw), index, cfg)
+            master = fragile_neighbours(scene_from_detections(choice.dets, bed, index, yaw), index, cfg)
             target_spec = master.mushrooms[index]
             self.note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
             t0 = time.perf_counter()
@@ -360,64 +509,166 @@ class HarvestLoop:
 
     # -- line 10, and the judge
     def execute(self, pick: Pick, choice: Choice, motion: Motion) -> None:
-        """Run the segments in the real world, then judge the pick from its ground truth."""
+        """Run the segments in the real world, reading the robot's sensors after the lift and before
+        the drop; then judge the pick from its ground truth."""
         from .robot.world import ExecutionLog
 
         world = self.world
+        target = choice.dets[choice.selection.mushroom_index]
+        before = self.judge_before()
         self.note(f"pick {pick.index + 1}: executing")
         t0 = time.perf_counter()
         log = ExecutionLog()
-        attached_before = {m.spec.id: m.attached for m in world.sim.mushrooms}
-        marks: list[tuple[str, float]] = []
-        for seg in motion.segments:
-            marks.append((seg.name, world.sim.time_s))
-            if seg.open_to_m is not None:
-                world.gripper.open(seg.open_to_m)
-            world.run(seg.t, seg.q, seg.qd, seg.grip_N, log, self.frame, watch=pick.true_id)
-            if seg.hold_s > 0:
-                world.settle(seg.hold_s, log, self.frame)
+        marks = run_segments(world, motion.segments, log, self.frame, pick.sensed)
+        self.recorder.executed(pick, motion.segments)
         pick.times_s["execute_wall"] = time.perf_counter() - t0
         pick.segments_s = {seg.name: round(seg.duration_s, 3) for seg in motion.segments}
         pick.uproot_stretch = next((seg.notes.get("time_stretch", 1.0) for seg in motion.segments
                                     if seg.name == "uproot"), 1.0)
-        self.judge(pick, choice, log, marks, attached_before)
+        self.sensed_verdict(pick, target.apex)
+        self.judge(pick, log, marks, before)
         self.recorder.outcome(pick, log, marks, motion.uproot, self.cfg.gripper.f_safe_N)
         self.note(f"pick {pick.index + 1}: {pick.status}")
 
-    def judge(self, pick: Pick, choice: Choice, log: Any, marks: list[tuple[str, float]],
-              attached_before: dict[int, bool]) -> None:
+    def sensed_verdict(self, pick: Pick, apex: np.ndarray) -> None:
+        """The robot's own verdict from its readings (module docstring); the rescan settles a pick
+        that came up without its cap."""
+        lift, drop = pick.sensed.get("after_lift"), pick.sensed.get("before_drop")
+        if drop is not None and holds(drop):
+            pick.verdict = "freed and held"
+        elif lift is not None and holds(lift):
+            pick.verdict = "freed and dropped"
+        else:
+            pick.verdict = ""
+            self.pending.append((pick.index, np.asarray(apex, dtype=float)))
+
+    def judge_before(self) -> dict[int, bool]:
+        """The judge's notes before the motion: which roots hold; and a fresh force record."""
+        world = self.world
+        with world.judging():
+            world.take_record()
+            return {spec.id: world.attached(spec.id) for spec in self.truth.mushrooms}
+
+    def judge(self, pick: Pick, log: Any, marks: list[tuple[str, float]], attached_before: dict[int, bool]) -> None:
         """The pick's outcome from the real world's ground truth (judging only, never planning)."""
         world = self.world
-        if pick.true_id is not None:
-            fail = world.sim.failures[world.sim.mushrooms.index(world.sim.mushroom(pick.true_id))]
-            if fail is not None and attached_before.get(pick.true_id, False):   # not a loose one's old failure
-                pick.real_detach_s = round(fail.time_s - dict(marks)["uproot"], 4)
-        pick.robot_s = log.sim_s
-        _judge(world, pick, log, attached_before, self.cfg)
-        if pick.status == "not detached":   # seen by a real robot too: the cap did not come up
-            self.held_at[choice.place] = choice.held + 1
-        for i in pick.collateral_detached:
-            when = log.detach_time_s.get(i, 0.0)
-            pick.collateral_during[i] = next((name for name, t in reversed(marks) if t <= when), "?")
+        with world.judging():
+            record = world.take_record()
+            if pick.true_id is not None:
+                fail = world.failure(pick.true_id)
+                if fail is not None and attached_before.get(pick.true_id, False):   # not a loose one's old failure
+                    pick.real_detach_s = round(fail.time_s - dict(marks)["uproot"], 4)
+            pick.robot_s = log.sim_s
+            _judge(world, pick, log, record, attached_before, self.cfg)
+            for i in pick.collateral_detached:
+                when = record.detach_time_s.get(i, 0.0)
+                pick.collateral_during[i] = next((name for name, t in reversed(marks) if t <= when), "?")
+
+    # -- the run's records
+    def checkpoint(self, wall_s: float) -> None:
+        """A pick is finished: its records, and the run's summary, report and resume record, now."""
+        self.finished = len(self.picks)
+        self.recorder.checkpoint(self, self.result("running", wall_s).summary())
+
+    def interrupted(self, wall_s: float) -> None:
+        """The run was stopped: the records of its finished picks stay; the summary says so."""
+        self.picks = self.picks[:self.finished]
+        summary = self.recorder.summary if self.recorder.summary is not None else \
+            self.result("running", wall_s).summary()
+        summary.update({"end_reason": f"interrupted after {self.finished} picks (resume with harvest --resume)",
+                        "wall_s": wall_s})
+        self.recorder.checkpoint(self, summary)
+
+    def record(self) -> dict[str, Any]:
+        """What ``resume_harvest`` needs to go on: the bed, configuration and seed, the finished
+        picks, the record of attempts and the robot's pending verdicts; and where the mushrooms
+        stood after the last pick (the judge's, to check that the replay got there too)."""
+        with self.world.judging():
+            apexes = {int(i): a.tolist() for i, a in self.world.apexes().items()}
+        return {"format": 1, "scene": self.scene.to_dict(), "config": self.cfg.to_dict(), "seed": self.seed,
+                "video": self.video, "picks": [p.to_json() for p in self.picks[:self.finished]],
+                "tried": [[p.tolist(), n] for p, n in self.tried], "held_at": self.held_at,
+                "pending": [[i, a.tolist()] for i, a in self.pending], "apexes_after": apexes,
+                "sim_time_s": self.world.sim.time_s,
+                "wall_s": self.recorder.summary["wall_s"] if self.recorder.summary else 0.0}
+
+    def replay(self) -> float:
+        """Bring a fresh loop to where the recorded run stopped: replay each finished pick's executed
+        segments into the real world, restore the record of attempts; raise where the replayed world
+        does not match the record. Returns the wall time the recorded run had taken (s)."""
+        from .robot.world import ExecutionLog
+
+        assert self.recorder.out is not None
+        record = read_resume(self.recorder.out)
+        self.picks = [Pick.from_json(p) for p in record["picks"]]
+        for pick in self.picks:
+            if "executed" in pick.files:
+                self.note(f"resuming: replaying pick {pick.index + 1}")
+                with self.world.judging():
+                    self.world.take_record()
+                run_segments(self.world, self.recorder.load_executed(pick), ExecutionLog(), self.frame, {})
+        with self.world.judging():
+            self.world.take_record()
+            apexes = self.world.apexes()
+        worst = max((float(np.linalg.norm(apexes[int(i)] - np.asarray(a))) for i, a in record["apexes_after"].items()),
+                    default=0.0)
+        if worst > 1e-6 or abs(self.world.sim.time_s - record["sim_time_s"]) > 1e-9:
+            raise ConfigError(f"{self.recorder.out}: the replayed picks did not bring the bed back to where the record "
+                              f"left it (a mushroom {worst * 1e3:.3f} mm away): the code or the engine changed since")
+        self.finished = len(self.picks)
+        self.tried = [(np.asarray(p, dtype=float), int(n)) for p, n in record["tried"]]
+        self.held_at = {int(k): int(v) for k, v in record["held_at"].items()}
+        self.pending = [(int(i), np.asarray(a, dtype=float)) for i, a in record["pending"]]
+        return float(record["wall_s"])
 
     def result(self, end_reason: str, wall_s: float) -> HarvestResult:
         """The run's verdict, per true mushroom."""
         f_safe = self.cfg.gripper.f_safe_N
         peak: dict[int, float] = {}
+        over: dict[int, float] = {}
         for p in self.picks:
             for mid, f in p.grip_peaks_N.items():
                 peak[mid] = max(peak.get(mid, 0.0), f)
+            for mid, t in p.grip_over_f_safe_s.items():
+                over[mid] = over.get(mid, 0.0) + t
         torn = set().union(*(p.collateral_detached for p in self.picks))
         mushrooms = []
-        for spec in self.truth.mushrooms:
-            f = peak.get(spec.id, 0.0)
-            mushrooms.append({"id": spec.id, "harvested": self.world.in_bin(spec.id),
-                              "peak_grip_force_N": round(f, 4), "bruised": bool(f > f_safe),
-                              "attempts": sum(1 for p in self.picks if p.true_id == spec.id),
-                              "collateral": spec.id in torn})
+        with self.world.judging():
+            for spec in self.truth.mushrooms:
+                f = peak.get(spec.id, 0.0)
+                mushrooms.append({"id": spec.id, "harvested": self.world.in_bin(spec.id),
+                                  "peak_grip_force_N": round(f, 4), "over_f_safe_s": round(over.get(spec.id, 0.0), 4),
+                                  "bruised": bool(f > f_safe),
+                                  "attempts": sum(1 for p in self.picks if p.true_id == spec.id),
+                                  "collateral": spec.id in torn})
         ok = sum(1 for m in mushrooms if m["harvested"] and not m["bruised"])
         return HarvestResult(self.scene, self.truth, self.picks, mushrooms, len(torn),
                              ok / len(mushrooms) if mushrooms else 0.0, wall_s, end_reason, self.frames)
+
+
+def holds(reading: dict[str, Any]) -> bool:
+    """The hand holds a cap: its fingers stopped apart, both fingertip sensors loaded."""
+    return reading["width_mm"] * 1e-3 > HELD_WIDTH_M and min(reading["finger_force_N"]) > TOUCH_N
+
+
+def run_segments(world: Any, segments: list[Any], log: Any, frame: Callable[[], None],
+                 sensed: dict[str, Any]) -> list[tuple[str, float]]:
+    """Run a pick's segments in the real world (the same calls for a pick and for its replay);
+    the robot's readings after the lift and just before the drop go into ``sensed``. Returns
+    the segments' start times."""
+    marks: list[tuple[str, float]] = []
+    for seg in segments:
+        if seg.name == "drop":
+            sensed["before_drop"] = world.sense().to_dict()
+        marks.append((seg.name, world.sim.time_s))
+        if seg.open_to_m is not None:
+            world.gripper.open(seg.open_to_m)
+        world.run(seg.t, seg.q, seg.qd, seg.grip_N, log, frame)
+        if seg.hold_s > 0:
+            world.settle(seg.hold_s, log, frame)
+        if seg.name == "lift":
+            sensed["after_lift"] = world.sense().to_dict()
+    return marks
 
 
 def planning_config(cfg: Config, held: int = 0) -> Config:
@@ -453,33 +704,22 @@ def fragile_neighbours(master: Scene, target_id: int, cfg: Config) -> Scene:
     return replace(master, mushrooms=specs)
 
 
-def _truth_of(world: Any, apex: np.ndarray) -> int | None:
-    """The true mushroom nearest a detected apex (judging only): a standing one, or one lying
-    loose in the bed (its root failed on an earlier pick but it fell from the hand), which the
-    camera sees and a later pick may put in the bin; never one already in the bin."""
-    best, best_d = None, TRUTH_MATCH_M
-    for m in world.sim.mushrooms:
-        if not m.attached and world.in_bin(m.spec.id):
-            continue
-        d = float(np.linalg.norm(m.apex() - np.asarray(apex)))
-        if d < best_d:
-            best, best_d = m.spec.id, d
-    return best
-
-
-def _judge(world: Any, pick: Pick, log: Any, attached_before: dict[int, bool], cfg: Config) -> None:
+def _judge(world: Any, pick: Pick, log: Any, record: Any, attached_before: dict[int, bool], cfg: Config) -> None:
+    """The pick's status from the ground truth (inside ``world.judging()``) and the judge's force
+    and failure ``record`` of the pick."""
     tid = pick.true_id
-    pick.grip_peaks_N = {i: round(f, 4) for i, f in log.peak_grip_N.items()}
+    pick.grip_peaks_N = {i: round(f, 4) for i, f in record.peak_grip_N.items()}
+    pick.grip_over_f_safe_s = {i: round(t, 4) for i, t in record.over_f_safe_s.items()}
     pick.max_tracking_error_rad = log.max_tracking_error_rad
     if tid is None:
         pick.status, pick.reason = "no mushroom there", "the target detection matched no mushroom in the bed"
         return
     pick.detached = not world.attached(tid)
     pick.harvested = world.in_bin(tid)
-    pick.peak_grip_force_N = round(log.peak_grip_N.get(tid, 0.0), 4)
-    pick.collateral_detached = [i for i in log.detached if i != tid and attached_before.get(i, False)]
-    pick.disturbed = [m.spec.id for m in world.sim.mushrooms
-                      if m.spec.id != tid and m.attached and world.apex_shift_mm(m.spec.id) > cfg.harvest.disturbed_mm]
+    pick.peak_grip_force_N = round(record.peak_grip_N.get(tid, 0.0), 4)
+    pick.collateral_detached = [i for i in record.detached if i != tid and attached_before.get(i, False)]
+    pick.disturbed = [i for i, held in attached_before.items()
+                      if i != tid and held and world.attached(i) and world.apex_shift_mm(i) > cfg.harvest.disturbed_mm]
     loose = not attached_before.get(tid, True)
     if pick.harvested:
         pick.status = "harvested"

@@ -195,6 +195,11 @@ class SimulatedDepthCamera(Camera):
         self._projection = projection_matrix(self.intrinsics, c.near_m, c.far_m).T.flatten().tolist()
         self.rng = np.random.default_rng(seed)
 
+    def reseed(self, seed: int | np.random.SeedSequence) -> None:
+        """Start the noise stream again from ``seed`` (a harvest seeds each pass's scan on its own,
+        so that a resumed run scans as the uninterrupted one would have)."""
+        self.rng = np.random.default_rng(seed)
+
     def render_clean(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free metric depth (0 outside the valid range) and the segmentation mask."""
         c, k = self.cfg.camera, self.intrinsics

@@ -29,7 +29,7 @@ def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_
     cfg = load_config(config_path).perception
     if not noise:
         cfg = cfg.replace(noise={"model": "none"})
-    console = Console(stderr=True)
+    console = Console(stderr=True, log_path=False)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=console, transient=True) as bar:
         task = bar.add_task("render", total=len(STAGES) + 1)

@@ -27,7 +27,7 @@ from . import PerceptionConfig
 
 if TYPE_CHECKING:  # the stage modules load Open3D and PyBullet: only when a scan runs
     from .camera import Camera, DepthFrame
-    from .estimate import Detection
+    from .estimate import Detection, Plane
     from .fusion import Fusion
 
 STAGES = ("render", "icp", "fusion", "estimation")
@@ -42,6 +42,7 @@ class PerceptionResult:
     fusion: Fusion
     frames: list[DepthFrame]
     poses: list[np.ndarray]                  # refined T_world_camera of each frame
+    casing: Plane | None = None              # the casing plane fitted to the fused cloud (RANSAC)
     times_s: dict[str, float] = field(default_factory=dict)
     cpu_s: dict[str, float] = field(default_factory=dict)
 
@@ -49,13 +50,24 @@ class PerceptionResult:
     def total_s(self) -> float:
         return float(sum(self.times_s.values()))
 
+    def perceived_bed(self, cell: Bed) -> Bed:
+        """The bed as this scan saw it: the cell's configured tray (its footprint) with the casing
+        at the height of the fitted plane under the tray's centre, not at the configured height
+        (which only aims the camera and bounds the fused region). The configured bed where the
+        scan found no casing plane."""
+        from dataclasses import replace
+
+        if self.casing is None or abs(self.casing.normal[2]) < 0.5:
+            return cell
+        return replace(cell, casing_height=float(-self.casing.offset / self.casing.normal[2]))
+
 
 def perceive(camera: Camera, bed: Bed, cfg: PerceptionConfig, seed: int = 0, views: int | None = None,
              progress: Callable[[str], None] | None = None) -> PerceptionResult:
     """Algorithm 1 lines 2-4 with any camera: scan, ICP, TSDF fusion, pose estimation.
 
     ``seed`` drives the kinematic pose errors (its own stream, apart from the camera's noise)."""
-    from .estimate import estimate_mushrooms
+    from .estimate import estimate_mushrooms, fit_casing_plane
     from .fusion import bed_box, fuse
     from .scan import PoseErrorModel, arc_poses, capture_scan, refine_poses
 
@@ -85,9 +97,11 @@ def perceive(camera: Camera, bed: Bed, cfg: PerceptionConfig, seed: int = 0, vie
     fused = fuse(frames, refined, bed, cfg.fusion)
     stop("fusion")
     start()
-    detections = estimate_mushrooms(fused.points, cfg.estimate, seed=seed)
+    casing = fit_casing_plane(fused.points, cfg.estimate.plane_threshold_m, seed)[0] if len(fused.points) >= 100 \
+        else None
+    detections = estimate_mushrooms(fused.points, cfg.estimate, seed=seed, casing=casing)
     stop("estimation")
-    return PerceptionResult(detections, fused, frames, refined, times, cpu)
+    return PerceptionResult(detections, fused, frames, refined, casing, times, cpu)
 
 
 def scan_scene(scene: Scene, cfg: PerceptionConfig | None = None, seed: int = 0, views: int | None = None,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import signal
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -202,7 +203,12 @@ class WorkerError(RuntimeError):
 def _worker_main(conn: Connection, scene: Scene, target_id: int, cfg: Config) -> None:
     """A rollout worker: its own engine copy of the master, kept in step by replaying the
     master's executed actions from the same start (the engine is deterministic, and an
-    in-memory restore is exact), then rolling out its share of the samples."""
+    in-memory restore is exact), then rolling out its share of the samples.
+
+    Ctrl-C in a terminal reaches the whole process group: the worker ignores it and the master,
+    which handles it, shuts the pool down; a master that is gone (a closed pipe) ends the worker
+    quietly, without a traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     usim = UprootSim(scene, target_id, cfg)
     usim.close_on_cap()
     shadow = usim.save()
@@ -228,7 +234,7 @@ def _worker_main(conn: Connection, scene: Scene, target_id: int, cfg: Config) ->
             t0 = time.perf_counter()
             q = usim.rollouts(actions)
             conn.send((q, t_sync, time.perf_counter() - t0))
-    except (EOFError, KeyboardInterrupt):
+    except (EOFError, KeyboardInterrupt, OSError):   # OSError: BrokenPipe, ConnectionReset
         pass
     finally:
         usim.close()

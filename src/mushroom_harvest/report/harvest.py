@@ -30,8 +30,16 @@ def _fmt(v: Any) -> str:
 
 def write_report(summary: dict[str, Any], out: Path, video: str | None = None) -> Path:
     """``out/report.html`` from a harvest ``summary`` (``HarvestResult.summary()``)."""
+    path = out / "report.html"
+    path.write_text(report_html(summary, video))
+    return path
+
+
+def report_html(summary: dict[str, Any], video: str | None = None) -> str:
+    """The report page of a harvest ``summary``."""
     rows = "".join(
         f"<tr><td>{m['id']}</td><td>{'yes' if m['harvested'] else 'no'}</td><td>{m['peak_grip_force_N']:.2f}</td>"
+        f"<td>{m.get('over_f_safe_s', 0.0) * 1e3:.0f}</td>"
         f"<td>{'yes' if m['bruised'] else 'no'}</td><td>{m['attempts']}</td>"
         f"<td>{'yes' if m.get('collateral') else 'no'}</td></tr>" for m in summary["mushrooms"])
     t = summary["time_per_mushroom_s"]
@@ -50,12 +58,18 @@ def write_report(summary: dict[str, Any], out: Path, video: str | None = None) -
     ]
     if video:
         parts.append(f'<video src="{html.escape(video)}" controls style="max-width:100%"></video>')
-    parts.append("<table><tr><th>id</th><th>harvested</th><th>peak grip (N)</th><th>bruised</th>"
+    sensing = summary.get("sensing")
+    if sensing:
+        parts.append(f"<p>The robot's own verdicts (from its joint, flange and fingertip sensors and the rescan) "
+                     f"agreed with the judge on {sensing['agree']} of {sensing['judged']} executed picks.</p>")
+    parts.append("<table><tr><th>id</th><th>harvested</th><th>peak grip, any physics step (N)</th>"
+                 "<th>time above f_safe (ms)</th><th>bruised</th>"
                  f"<th>attempts</th><th>torn out picking another</th></tr>{rows}</table>")
     for p in summary["pick_log"]:
         colour = STATUS_COLOUR.get(p["status"], "#000")
         parts.append(f"<h2>Pick {p['index'] + 1}: <span style='color:{colour}'>{html.escape(p['status'])}</span></h2>")
         facts = {"detections": p["detections"], "target detection": p["target_detection"],
+                 "robot's verdict (sensed)": p.get("verdict") or "-",
                  "true mushroom (judge only)": p["true_id"], "peak grip on it (N)": p["peak_grip_force_N"],
                  "collateral detached": p["collateral_detached"], "neighbours disturbed": p["disturbed"],
                  "robot motion (s)": p["robot_s"], "max arm tracking error (rad)": p["max_tracking_error_rad"]}
@@ -75,14 +89,12 @@ def write_report(summary: dict[str, Any], out: Path, video: str | None = None) -
         parts.append(_img(files.get("scan"), "scan and detections") + _img(files.get("grasps"), "grasps")
                      + _img(files.get("plan"), "plan") + _img(files.get("outcome"), "outcome") + "</p>")
     parts.append("</body></html>")
-    path = out / "report.html"
-    path.write_text("\n".join(parts))
-    return path
+    return "\n".join(parts)
 
 
 def plot_pick(trace: Sequence[tuple[float, float]], marks: Sequence[tuple[str, float]], plan: Any, stretch: float,
               f_safe_N: float, status: str, path: Path) -> Path:
-    """The real world's grip force on the target cap over the pick, the segments marked, with the
+    """The robot's fingertip force sensors (both fingers' sum) over the pick, the segments marked, with the
     plan's commanded grip over the uproot segment and f_safe."""
     import numpy as np
 
@@ -90,7 +102,7 @@ def plot_pick(trace: Sequence[tuple[float, float]], marks: Sequence[tuple[str, f
     f = np.array([b for _, b in trace])
     t0 = marks[0][1] if marks else (t[0] if len(t) else 0.0)
     fig, ax = plt.subplots(figsize=(8, 3))
-    ax.plot(t - t0, f, color="#1565c0", label="grip force on the cap (real world)")
+    ax.plot(t - t0, f, color="#1565c0", label="fingertip sensors, both fingers (real world)")
     ax.axhline(f_safe_N, color="#c62828", ls="--", label="f_safe")
     up = dict(marks).get("uproot")
     if up is not None and plan is not None:

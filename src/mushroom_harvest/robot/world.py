@@ -2,25 +2,35 @@
 
 It is a separate, richer simulation than the planner's master: the full arm under joint position
 control with the Panda's limits, the project's hand on its flange, a drop-off bin, and mushrooms
-whose material values were drawn around the identified ones (``perturb_materials``) and are never
-shown to the planner. Its ground truth judges each pick: did the root fail, did the mushroom reach
-the bin, how hard did the fingers ever squeeze each cap (bruised above f_safe), which neighbours
-were moved or torn out.
+whose material values were drawn around the identified ones (``perturb_materials``, by the
+*world's* spreads ``harvest.world_*``, which may be wider than the spreads the planner assumes)
+and are never shown to the planner.
 
-Grip forces are read as the planner reads them: the total normal force of both fingers on a cap,
-once per control period (10 ms), not every physics step, so that "bruised" means a squeeze held
-for a control period rather than a one-step contact spike.
+Two kinds of access, kept apart:
+
+- **Sensing** (``sense``, ``Sensed``): what a Panda with a Franka Hand and fingertip force sensors
+  gives a robot program: joint positions, velocities and torques, the external force at the
+  flange, the finger width and each fingertip's normal force. The loop decides from these alone
+  (and from the camera) whether a root held.
+- **Ground truth** (``attached``, ``in_bin``, ``apex_shift_mm``, ``truth_of``, ``failure``,
+  ``take_record``): only inside ``judging()``; outside it they raise ``TruthLockedError``. The judge
+  opens it after each pick to score the run; nothing that plans or decides does.
+
+The judge's force record is taken every physics step: the total normal force of both fingers on
+each cap, its peak (a bruise is a peak above f_safe) and the time spent above f_safe.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from ..config import Config
-from ..panda import PARK_Q
+from ..panda import ARM_JOINTS, PARK_Q
 from ..scene import Scene
 from ..sim.bullet import Pose
 from ..sim.gripper import FINGERS, Gripper
@@ -32,11 +42,22 @@ BIN_HALF_M = 0.07
 MIN_CAP_FRICTION = 0.01   # the floor of any drawn or worst-case cap friction
 BIN_WALL_M = 0.05
 BIN_RGBA = (0.2, 0.45, 0.7, 1.0)
+GRAVITY_M_S2 = 9.81
+MATERIAL_KEYS = ("young_modulus_Pa", "yield_stress_Pa", "cap_lateral_friction")
+
+
+class TruthLockedError(RuntimeError):
+    """Ground truth was read outside the judge (``RealWorld.judging``)."""
 
 
 def perturb_materials(scene: Scene, cfg: Config, seed: int) -> Scene:
-    """The bed with each mushroom's *true* E, S_y and cap friction drawn around the configured values:
-    ``E x U(1 -+ s_E)``, ``S_y x U(1 -+ s_y)``, ``mu + U(-+ s_mu)`` (HarvestConfig spreads)."""
+    """The bed with each mushroom's *true* E, S_y and cap friction drawn around the configured values
+    by the world's spreads: ``E x U(1 -+ s_E)``, ``S_y x U(1 -+ s_y)``, ``mu + U(-+ s_mu)``
+    (``harvest.world_stiffness_spread``, ``world_yield_spread``, ``world_friction_spread``).
+
+    A value the bed file gives for a mushroom is that mushroom's truth and is kept as it is (a bed
+    can so hold a root outside any spread); the draws are made for every mushroom and value all the
+    same, so that giving one value does not change the others'."""
     from dataclasses import replace
 
     h, m = cfg.harvest, cfg.mushroom
@@ -44,30 +65,66 @@ def perturb_materials(scene: Scene, cfg: Config, seed: int) -> Scene:
     out = []
     for spec in scene.mushrooms:
         base = spec.material_config(m)
+        drawn = {
+            "young_modulus_Pa": float(base.young_modulus_Pa * rng.uniform(1 - h.world_stiffness_spread,
+                                                                          1 + h.world_stiffness_spread)),
+            "yield_stress_Pa": float(base.yield_stress_Pa * rng.uniform(1 - h.world_yield_spread,
+                                                                        1 + h.world_yield_spread)),
+            "cap_lateral_friction": float(max(MIN_CAP_FRICTION, base.cap_lateral_friction
+                                              + rng.uniform(-h.world_friction_spread, h.world_friction_spread))),
+        }
         material = dict(spec.material)
-        material["young_modulus_Pa"] = float(base.young_modulus_Pa * rng.uniform(1 - h.stiffness_spread,
-                                                                                  1 + h.stiffness_spread))
-        material["yield_stress_Pa"] = float(base.yield_stress_Pa * rng.uniform(1 - h.yield_spread, 1 + h.yield_spread))
-        material["cap_lateral_friction"] = float(max(MIN_CAP_FRICTION, base.cap_lateral_friction
-                                                     + rng.uniform(-h.friction_spread, h.friction_spread)))
+        for key in MATERIAL_KEYS:
+            material.setdefault(key, drawn[key])
         out.append(replace(spec, material=material))
     return replace(scene, mushrooms=tuple(out))
 
 
+@dataclass(frozen=True)
+class Sensed:
+    """One reading of the robot's own sensors (world frame, SI units).
+
+    ``flange_force_N`` is the external force on the flange beyond the hand's own weight (what a
+    Franka estimates from its joint torques as ``O_F_ext_hat_K``; the simulation reads the hand's
+    mount directly): a held mushroom pulls it down by its weight, a root that holds by far more."""
+
+    t_s: float
+    q_rad: np.ndarray
+    qd_rad_s: np.ndarray
+    tau_Nm: np.ndarray
+    flange_force_N: np.ndarray
+    width_m: float
+    finger_force_N: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"t_s": round(self.t_s, 4), "width_mm": round(self.width_m * 1e3, 2),
+                "finger_force_N": [round(float(f), 3) for f in self.finger_force_N],
+                "flange_force_N": [round(float(f), 3) for f in self.flange_force_N]}
+
+
 @dataclass
 class ExecutionLog:
-    """What the real world did during some executed segments."""
+    """What the robot recorded during some executed segments (its own sensing only)."""
 
     sim_s: float = 0.0
-    peak_grip_N: dict[int, float] = field(default_factory=dict)   # per mushroom id, fingers on its cap
-    detached: list[int] = field(default_factory=list)             # ids whose root failed
-    detach_time_s: dict[int, float] = field(default_factory=dict)  # and when (simulation clock)
     max_tracking_error_rad: float = 0.0
-    grip_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, grip on the watched cap)
+    grip_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, both fingertip sensors' sum)
+
+
+@dataclass
+class TruthRecord:
+    """The judge's record since the last ``take_record``: per mushroom id, the peak total normal
+    force of both fingers on its cap over every physics step, the time it spent above f_safe, and
+    which roots failed when."""
+
+    peak_grip_N: dict[int, float] = field(default_factory=dict)
+    over_f_safe_s: dict[int, float] = field(default_factory=dict)
+    detached: list[int] = field(default_factory=list)
+    detach_time_s: dict[int, float] = field(default_factory=dict)
 
 
 class RealWorld:
-    """The cell: bed (true parameters), Panda with hand, bin; steps and judges."""
+    """The cell: bed (true parameters), Panda with hand, bin; steps, senses and (to the judge) tells the truth."""
 
     def __init__(self, scene: Scene, cfg: Config) -> None:
         self.cfg, self.scene = cfg, scene
@@ -83,10 +140,15 @@ class RealWorld:
         self.sim.gripper = self.gripper
         self.bin_centre = np.array([h.drop_x_m, h.drop_y_m, scene.bed.casing_height])
         self._build_bin()
+        self._judging = 0
+        self._record = TruthRecord()
+        self._cap_of = {m.body.uid: m.spec.id for m in self.sim.mushrooms}
+        self._hand_weight_N = GRAVITY_M_S2 * (cfg.gripper.hand_mass_kg + 2 * cfg.gripper.finger_mass_kg)
         self.rest_apex = {m.spec.id: m.apex().copy() for m in self.sim.mushrooms}
         self.q_target = PARK_Q.copy()
         self.gripper.open()
         self.settle(0.2)
+        self._record = TruthRecord()
 
     def _build_bin(self) -> None:
         w, c = self.world, self.bin_centre
@@ -103,10 +165,10 @@ class RealWorld:
         self.run(np.array([0.0, seconds]), np.stack([self.q_target] * 2), np.zeros((2, 7)), None, log, frame)
 
     def run(self, t: np.ndarray, q: np.ndarray, qd: np.ndarray, grip_N: np.ndarray | None,
-            log: ExecutionLog | None = None, frame: Callable[[], None] | None = None,
-            watch: int | None = None) -> None:
+            log: ExecutionLog | None = None, frame: Callable[[], None] | None = None) -> None:
         """Track the timed joint trajectory (t, q, qd), interpolated every physics step; ``grip_N``
-        (per sample, total squeeze) is commanded when it changes. Records into ``log``."""
+        (per sample, total squeeze) is commanded when it changes. The robot's readings go into
+        ``log`` (once per control period), the judge's force record is kept every physics step."""
         dt = self.sim.world.dt_s
         per_control = self.sim.steps_per_control
         steps = round(float(t[-1] - t[0]) / dt)
@@ -122,39 +184,111 @@ class RealWorld:
                 if abs(g - self.gripper.grip_force_N) > 1e-9 or self.gripper.finger_target_m != 0.0:
                     self.gripper.close(g)
             _, freed = self.sim.step_physics()
-            if log is None:
-                continue
-            log.detached.extend(freed)
+            fingers = self._record_forces(dt)
+            self._record.detached.extend(freed)
             for i in freed:
-                log.detach_time_s[i] = self.sim.time_s
-            if k % per_control == 0:
-                self._record(log, watch)
+                self._record.detach_time_s[i] = self.sim.time_s
+            if log is not None and k % per_control == 0:
+                log.grip_trace.append((self.sim.time_s, float(fingers.sum())))
+                err = float(np.abs(self.arm.q() - self.q_target).max())
+                log.max_tracking_error_rad = max(log.max_tracking_error_rad, err)
             if frame is not None:
                 frame()
         if log is not None:
             log.sim_s += self.sim.time_s - start
 
-    def _record(self, log: ExecutionLog, watch: int | None) -> None:
-        for m in self.sim.mushrooms:
-            f = float(self.gripper.finger_forces(m.body, CAP_LINK).sum())
-            if f > log.peak_grip_N.get(m.spec.id, 0.0):
-                log.peak_grip_N[m.spec.id] = f
-            if watch is not None and m.spec.id == watch:
-                log.grip_trace.append((self.sim.time_s, f))
-        err = float(np.abs(self.arm.q() - self.q_target).max())
-        log.max_tracking_error_rad = max(log.max_tracking_error_rad, err)
+    def _record_forces(self, dt_s: float) -> np.ndarray:
+        """One pass over the hand's contacts: the judge's per-cap totals (peak, time above f_safe),
+        and the two fingertip sensors' readings (anything touching a pad), which it returns."""
+        fingers = np.zeros(2)
+        caps: dict[int, float] = {}
+        for c in self.world.p.getContactPoints(bodyA=self.gripper.body.uid):
+            if c[3] not in FINGERS:
+                continue
+            fingers[FINGERS.index(c[3])] += c[9]
+            mid = self._cap_of.get(c[2])
+            if mid is not None and c[4] == CAP_LINK:
+                caps[mid] = caps.get(mid, 0.0) + c[9]
+        rec, f_safe = self._record, self.cfg.gripper.f_safe_N
+        for mid, f in caps.items():
+            if f > rec.peak_grip_N.get(mid, 0.0):
+                rec.peak_grip_N[mid] = f
+            if f > f_safe:
+                rec.over_f_safe_s[mid] = rec.over_f_safe_s.get(mid, 0.0) + dt_s
+        return fingers
 
-    # -- ground truth
+    # -- sensing: what the robot itself has
+    def sense(self) -> Sensed:
+        """The robot's sensors now: joints (q, qd, measured torque), the external force at the
+        flange, finger width and the fingertip sensors' normal forces."""
+        states = self.world.p.getJointStates(self.arm.body.uid, list(ARM_JOINTS))
+        fingers = np.zeros(2)
+        for c in self.world.p.getContactPoints(bodyA=self.gripper.body.uid):
+            if c[3] in FINGERS:
+                fingers[FINGERS.index(c[3])] += c[9]
+        # the mount's reaction is the force the hand exerts on the flange; beyond the hand's own
+        # weight, it is what the hand carries or is held back by (a hand at rest: zero)
+        mount = self.gripper.flange.reaction()[:3]
+        external = -mount - np.array([0.0, 0.0, -self._hand_weight_N])
+        return Sensed(self.sim.time_s, np.array([s[0] for s in states]), np.array([s[1] for s in states]),
+                      np.array([s[3] for s in states]), external, self.gripper.opening_m(), fingers)
+
+    # -- ground truth: the judge's only
+    @contextmanager
+    def judging(self) -> Iterator[RealWorld]:
+        """Open the ground truth for the judge (nested uses are fine)."""
+        self._judging += 1
+        try:
+            yield self
+        finally:
+            self._judging -= 1
+
+    def _truth(self, what: str) -> None:
+        if not self._judging:
+            raise TruthLockedError(f"{what} is ground truth: only the judge reads it (inside RealWorld.judging())")
+
     def attached(self, mushroom_id: int) -> bool:
+        self._truth("whether a root holds")
         return self.sim.mushroom(mushroom_id).attached
 
     def in_bin(self, mushroom_id: int) -> bool:
+        self._truth("whether a mushroom is in the bin")
         p = self.sim.mushroom(mushroom_id).apex()
         d = np.abs(p[:2] - self.bin_centre[:2])
         return bool((d < BIN_HALF_M).all() and p[2] < self.bin_centre[2] + BIN_WALL_M + 0.05)
 
     def apex_shift_mm(self, mushroom_id: int) -> float:
+        self._truth("how far a mushroom moved")
         return float(np.linalg.norm(self.sim.mushroom(mushroom_id).apex() - self.rest_apex[mushroom_id]) * 1e3)
+
+    def apexes(self) -> dict[int, np.ndarray]:
+        self._truth("where the mushrooms are")
+        return {m.spec.id: m.apex().copy() for m in self.sim.mushrooms}
+
+    def failure(self, mushroom_id: int) -> Any:
+        """The root failure record of a mushroom (``FailureRecord`` or None)."""
+        self._truth("when a root failed")
+        return self.sim.failures[self.sim.mushrooms.index(self.sim.mushroom(mushroom_id))]
+
+    def take_record(self) -> TruthRecord:
+        """The judge's force and failure record since the last call (and a fresh one started)."""
+        self._truth("the force on each cap")
+        out, self._record = self._record, TruthRecord()
+        return out
+
+    def truth_of(self, apex: np.ndarray, match_m: float) -> int | None:
+        """The true mushroom nearest ``apex`` within ``match_m``: a standing one, or one lying loose in
+        the bed (its root failed on an earlier pick but it fell from the hand), which the camera
+        sees and a later pick may put in the bin; never one already in the bin."""
+        self._truth("which mushroom stands where")
+        best, best_d = None, match_m
+        for m in self.sim.mushrooms:
+            if not m.attached and self.in_bin(m.spec.id):
+                continue
+            d = float(np.linalg.norm(m.apex() - np.asarray(apex)))
+            if d < best_d:
+                best, best_d = m.spec.id, d
+        return best
 
     def close(self) -> None:
         self.sim.close()

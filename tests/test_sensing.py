@@ -1,0 +1,165 @@
+"""Issue 20: the loop acts on what the robot senses; ground truth is the judge's alone; the world
+draws its truth apart from what the planner assumes; bruises from every physics step."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from mushroom_harvest.config import Config
+from mushroom_harvest.robot.world import RealWorld, TruthLockedError, perturb_materials
+from mushroom_harvest.scene import Bed, generate_bed, single_mushroom_scene
+
+CFG = Config()
+
+
+def test_the_world_draws_its_own_spread_and_keeps_a_bed_files_values() -> None:
+    """World spreads twice the assumed ones reach beyond the assumed bounds (and stay within their
+    own); the planner's worst cases still come from the assumed spread; a value the bed gives is
+    the truth, and giving it does not change the other mushrooms' draws."""
+    from mushroom_harvest.pipeline import planning_config
+
+    wide = CFG.replace(harvest={"world_stiffness_spread": 0.4, "world_yield_spread": 0.4,
+                                "world_friction_spread": 0.1})
+    bed = generate_bed(8, 2)
+    m, h = CFG.mushroom, CFG.harvest
+    draws = [perturb_materials(bed, wide, seed).mushrooms for seed in range(10)]
+    e = np.array([s.material["young_modulus_Pa"] / m.young_modulus_Pa for d in draws for s in d])
+    y = np.array([s.material["yield_stress_Pa"] / m.yield_stress_Pa for d in draws for s in d])
+    mu = np.array([s.material["cap_lateral_friction"] - m.cap_lateral_friction for d in draws for s in d])
+    assert np.abs(e - 1).max() <= 0.4 and np.abs(e - 1).max() > h.stiffness_spread
+    assert np.abs(y - 1).max() <= 0.4 and np.abs(y - 1).max() > h.yield_spread
+    assert np.abs(mu).max() <= 0.1 + 1e-12 and np.abs(mu).max() > h.friction_spread
+    assert planning_config(wide).mushroom == planning_config(CFG).mushroom
+    strong = replace(bed.mushrooms[3], material={"yield_stress_Pa": 2.0 * m.yield_stress_Pa})
+    given = replace(bed, mushrooms=(*bed.mushrooms[:3], strong, *bed.mushrooms[4:]))
+    a, b = perturb_materials(bed, wide, 5), perturb_materials(given, wide, 5)
+    assert b.mushrooms[3].material["yield_stress_Pa"] == 2.0 * m.yield_stress_Pa
+    assert b.mushrooms[3].material["young_modulus_Pa"] == a.mushrooms[3].material["young_modulus_Pa"]
+    assert [s.material for i, s in enumerate(b.mushrooms) if i != 3] == \
+        [s.material for i, s in enumerate(a.mushrooms) if i != 3]
+
+
+def test_ground_truth_is_locked_outside_the_judge() -> None:
+    with RealWorld(single_mushroom_scene(), CFG) as world:
+        reads = [lambda: world.attached(0), lambda: world.in_bin(0), lambda: world.apex_shift_mm(0),
+                 world.apexes, lambda: world.failure(0), world.take_record,
+                 lambda: world.truth_of(np.zeros(3), 0.03)]
+        for read in reads:
+            with pytest.raises(TruthLockedError, match="judge"):
+                read()
+        with world.judging():
+            assert world.attached(0) and not world.in_bin(0) and world.failure(0) is None
+        with pytest.raises(TruthLockedError):
+            world.attached(0)
+        s = world.sense()   # the robot's own sensors are always there
+        assert s.q_rad.shape == (7,) and s.tau_Nm.shape == (7,) and s.width_m > 0.05
+        assert np.abs(s.flange_force_N).max() < 0.05          # the hand at rest carries nothing
+
+
+def test_fingertip_sensors_and_the_judges_force_record_against_the_command() -> None:
+    """Fingers closed on a cap with a total squeeze F: at rest the two fingertip sensors sum to F
+    (Newton's third law on the cap) and the hand holds; the judge's per-step record peaks at or above
+    F and counts the time above f_safe exactly when F exceeds it."""
+    from mushroom_harvest.hand import top_down
+    from mushroom_harvest.panda import PARK_Q
+    from mushroom_harvest.pipeline import holds
+    from mushroom_harvest.sim.arm import ArmModel
+    from mushroom_harvest.sim.gripper import FINGERS
+    from mushroom_harvest.task import grasp_opening_m, grip_point
+
+    scene = single_mushroom_scene()
+    spec = scene.mushrooms[0]
+    f_safe = CFG.gripper.f_safe_N
+    with RealWorld(scene, CFG) as world, ArmModel(CFG, world.base, scene.bed, ()) as model:
+        tcp = grip_point(spec)
+        q = model.ik(tcp, top_down(tcp).orientation, PARK_Q, restarts=4)
+        world.arm.reset(q)                                    # the hand put round the cap, open
+        world.q_target = q.copy()
+        world.gripper.body.set_pose(world.arm.hand_pose())
+        for j in FINGERS:
+            world.gripper.body.reset_joint(j, grasp_opening_m(spec) / 2)
+        world.gripper.open(grasp_opening_m(spec))
+        world.settle(0.2)
+        assert not holds(world.sense().to_dict())             # open: nothing touches the pads
+        with world.judging():
+            world.take_record()
+        for force, hold_s in ((0.8 * f_safe, 0.4), (1.3 * f_safe, 0.5)):
+            world.gripper.close(force)
+            world.settle(hold_s)
+            s = world.sense()
+            with world.judging():
+                record = world.take_record()
+            assert s.finger_force_N.sum() == pytest.approx(force, rel=0.03)
+            assert holds(s.to_dict()) and abs(s.width_m - spec.cap_diameter) < 0.004   # on the cap
+            assert record.peak_grip_N[0] >= 0.98 * force
+            if force < f_safe:
+                assert record.over_f_safe_s.get(0, 0.0) < 0.02     # at most the closing impact
+            else:
+                assert record.over_f_safe_s[0] == pytest.approx(hold_s, abs=0.01)
+
+
+def test_the_casing_comes_from_the_scan_not_the_tray_setting() -> None:
+    """A bed whose casing stands 12 mm above the tray's configured height: the scan, aimed by the
+    configuration, finds the casing where it is."""
+    from mushroom_harvest.perception.camera import SimulatedDepthCamera
+    from mushroom_harvest.perception.perceive import perceive
+    from mushroom_harvest.sim.world import BedSim
+
+    truth = generate_bed(3, 6)
+    truth = replace(truth, bed=Bed(truth.bed.size, 0.012),
+                    mushrooms=tuple(replace(s, position=(s.position[0], s.position[1], s.position[2] + 0.012))
+                                    for s in truth.mushrooms))
+    cell = Bed(truth.bed.size, 0.0)
+    with BedSim(truth) as sim:
+        camera = SimulatedDepthCamera(sim, CFG.perception, seed=np.random.SeedSequence([0, 0]))
+        scan = perceive(camera, cell, CFG.perception, seed=0, views=4)
+    assert scan.perceived_bed(cell).casing_height == pytest.approx(0.012, abs=0.0015)
+    assert scan.perceived_bed(cell).size == cell.size
+    assert len(scan.detections) == 3
+
+
+class _StrictSim:
+    """The real world's simulation as the loop may see it: its clock and stepping, but no mushroom
+    state unless the judge has opened the truth."""
+
+    def __init__(self, sim, world) -> None:
+        self._sim, self._world = sim, world
+
+    def __getattr__(self, name: str):
+        if name in ("mushrooms", "mushroom", "failures", "detach_time_s", "scene") and not self._world._judging:
+            raise TruthLockedError(f"the loop read sim.{name} outside the judge")
+        return getattr(self._sim, name)
+
+
+@pytest.mark.slow
+def test_the_loop_senses_a_root_that_held_and_retries_it_harder(monkeypatch) -> None:
+    """A root far stronger than the planner assumes (the bed file's truth): the plan tears it out in
+    the master, not in the real world. Without reading the truth (the world refuses, even through its
+    simulation's mushrooms), the robot finds its hand empty after the lift, sees the mushroom still
+    standing at the rescan, calls it rooted, and plans the retry against a stronger root."""
+    import mushroom_harvest.pipeline as pipeline
+    import mushroom_harvest.robot.world as world_module
+
+    class StrictWorld(RealWorld):
+        def __init__(self, scene, cfg) -> None:
+            super().__init__(scene, cfg)
+            self.sim = _StrictSim(self.sim, self)
+
+    monkeypatch.setattr(world_module, "RealWorld", StrictWorld)
+    held: list[int] = []
+    original = pipeline.planning_config
+    monkeypatch.setattr(pipeline, "planning_config", lambda cfg, h=0: held.append(h) or original(cfg, h))
+    scene = generate_bed(1, 11, cluster_probability=0.0)
+    strong = replace(scene.mushrooms[0], material={"yield_stress_Pa": 1e8})
+    cfg = CFG.replace(mppi={"samples": 16, "horizon": 10}, harvest={"max_attempts": 2})
+    result = pipeline.harvest(replace(scene, mushrooms=(strong,)), cfg, seed=0, workers=1)
+    s = result.summary()
+    log = s["pick_log"]
+    assert [p["status"] for p in log] == ["not detached", "not detached"], [p["reason"] for p in log]
+    assert log[0]["verdict"] == "rooted" and not pipeline.holds(log[0]["sensed"]["after_lift"])
+    assert held == [0, 1]                       # the retry planned against a root judged to have held
+    assert s["sensing"]["agree"] == s["sensing"]["judged"] >= 1
+    assert s["end_reason"] == "only skipped mushrooms left"
