@@ -6,7 +6,8 @@ force on a cap above f_safe at any physics step). Writes the aggregates beside t
 ``--out``, and the run folders (reports, per-bed summaries) under runs/benchmark_harvest/.
 
     .venv/bin/python benchmarks/harvest.py [--singles 20] [--clusters 4] [--samples 60] [--seed 0]
-        [--engine pybullet|mujoco] [--world-spread 1.0] [--outside 0] [--out benchmarks/results/harvest.json]
+        [--engine pybullet|mujoco] [--world-spread 1.0] [--outside 0] [--uproot open-loop|closed-loop]
+        [--out benchmarks/results/harvest.json]
 
 ``--engine`` picks the planner's engine; the real world is always PyBullet's Panda, and the beds
 depend on the seed alone, so two runs with the same seed and another engine are the same beds.
@@ -64,11 +65,14 @@ def main() -> None:
     ap.add_argument("--world-spread", type=float, default=1.0,
                     help="the world's spreads as a multiple of the assumed ones")
     ap.add_argument("--outside", type=int, default=0, help="runs of the bed beyond the envelope")
+    ap.add_argument("--uproot", choices=["open-loop", "closed-loop"], default="open-loop",
+                    help="harvest.uproot_control: replay the plan, or re-plan every control period")
     ap.add_argument("--out", default="benchmarks/results/harvest.json")
     args = ap.parse_args()
     cfg = Config() if args.engine is None else Config().replace(mppi={"engine": args.engine})
     h = cfg.harvest
-    cfg = cfg.replace(harvest={"world_stiffness_spread": h.stiffness_spread * args.world_spread,
+    cfg = cfg.replace(harvest={"uproot_control": args.uproot,
+                               "world_stiffness_spread": h.stiffness_spread * args.world_spread,
                                "world_yield_spread": h.yield_spread * args.world_spread,
                                "world_friction_spread": h.friction_spread * args.world_spread})
     if args.samples or args.horizon:
@@ -80,6 +84,7 @@ def main() -> None:
                          "horizon": cfg.mppi.horizon,
                          "after_detach": [cfg.mppi.samples_after_detach, cfg.mppi.horizon_after_detach],
                          "plan_yield_factor": cfg.harvest.plan_yield_factor, "detector": cfg.harvest.detector,
+                         "uproot_control": cfg.harvest.uproot_control,
                          "assumed_spreads": {"stiffness": cfg.harvest.stiffness_spread,
                                              "yield": cfg.harvest.yield_spread,
                                              "friction": cfg.harvest.friction_spread},

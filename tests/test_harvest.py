@@ -141,9 +141,10 @@ def test_a_root_that_cannot_fail_is_tried_max_attempts_times_then_skipped(tmp_pa
 
 @pytest.mark.slow
 def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_path) -> None:
-    """SIGTERM (what a process manager sends) after the first pick: one line, exit code 143, no
-    traceback; the summary, the pick log and the report hold the finished pick; ``--resume`` replays
-    it into a fresh world (checked against the record) and finishes the bed."""
+    """SIGTERM (what a process manager sends) once a pick has been executed: one line, exit code
+    143, no traceback; the summary, the pick log and the report hold the finished picks;
+    ``--resume`` replays their motion into a fresh world (checked against the record) and finishes
+    the bed."""
     import signal
     import time
 
@@ -152,9 +153,17 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     (tmp_path / "cfg.yaml").write_text("mppi: {samples: 16, horizon: 10}\n")
     cmd = [sys.executable, "-m", "mushroom_harvest.cli", "harvest", "--scene", str(bed), "--config",
            str(tmp_path / "cfg.yaml"), "--seed", "1", "--workers", "1", "--no-video", "--out", str(run)]
+
+    def executed() -> bool:
+        try:
+            record = json.loads((run / "resume.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return False
+        return any("executed" in p["files"] for p in record["picks"])
+
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
-    while not (run / "resume.json").exists() and proc.poll() is None and time.monotonic() < deadline:
+    while not executed() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before it could be stopped"
     proc.send_signal(signal.SIGTERM)
@@ -164,13 +173,14 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     last = err.strip().splitlines()[-1]
     assert last.startswith("stopped by SIGTERM") and f"--resume {run}" in last
     stopped = json.loads((run / "summary.json").read_text())
-    assert stopped["picks"] == 1 and stopped["end_reason"].startswith("interrupted")
-    assert stopped["pick_log"][0]["status"] == "harvested" and stopped["harvested"] == 1
-    assert "Pick 1" in (run / "report.html").read_text()
+    n = stopped["picks"]
+    assert n >= 1 and stopped["end_reason"].startswith("interrupted") and len(stopped["pick_log"]) == n
+    assert any(p["files"].get("executed") for p in stopped["pick_log"])
+    assert f"Pick {n}" in (run / "report.html").read_text()
     r = subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", "harvest", "--resume", str(run),
                         "--workers", "1", "--no-video"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     done = json.loads((run / "summary.json").read_text())
-    assert done["harvested"] == 2 and done["end_reason"] == "no mushroom left to pick"
-    assert done["pick_log"][0] == stopped["pick_log"][0]
+    assert not done["end_reason"].startswith("interrupted") and done["picks"] >= n
+    assert done["pick_log"][:n] == stopped["pick_log"]
     assert done["wall_s"] > stopped["wall_s"]

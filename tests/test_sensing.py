@@ -163,3 +163,33 @@ def test_the_loop_senses_a_root_that_held_and_retries_it_harder(monkeypatch) -> 
     assert held == [0, 1]                       # the retry planned against a root judged to have held
     assert s["sensing"]["agree"] == s["sensing"]["judged"] >= 1
     assert s["end_reason"] == "only skipped mushrooms left"
+
+
+def test_closed_loop_needs_the_engine_that_can_resynchronise() -> None:
+    from mushroom_harvest.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"closed-loop.*mujoco"):
+        CFG.replace(harvest={"uproot_control": "closed-loop"}, mppi={"engine": "pybullet"})
+
+
+@pytest.mark.slow
+def test_closed_loop_uproot_harvests_and_its_motion_replays(tmp_path) -> None:
+    """Closed loop on a single mushroom: MPPI re-plans every control period from the master kept
+    in step with the real hand, the cap comes free in the real world and reaches the bin unbruised;
+    the pick's executed motion (one segment per control period) replays into a fresh world to the
+    same bed, which is what a resume relies on."""
+    from mushroom_harvest.pipeline import HarvestLoop, RunRecorder, harvest
+
+    cfg = CFG.replace(harvest={"uproot_control": "closed-loop"})
+    scene = generate_bed(1, 11, cluster_probability=0.0)
+    s = harvest(scene, cfg, seed=0, out=tmp_path, workers=1).summary()
+    pick = s["pick_log"][0]
+    assert pick["status"] == "harvested" and pick["verdict"] == "freed and held", pick["reason"]
+    loop = pick["closed_loop"]
+    assert loop["stop"] == "goal reached with the cap free" and loop["updates"] >= 20
+    assert loop["max_tcp_error_mm"] < 5.0          # the arm followed the re-planned hand path
+    assert loop["master_detach_s"] is not None and pick["real_detach_s"] is not None
+    assert not s["mushrooms"][0]["bruised"]
+    with HarvestLoop(scene, cfg, 0, RunRecorder(tmp_path), None, 1, False) as again:
+        again.replay()                             # raises if the replayed bed differs from the record
+        assert len(again.picks) == 1

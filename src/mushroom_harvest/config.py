@@ -464,6 +464,10 @@ class HarvestConfig:
     max_picks: int = _field(40, "attempt limit of the whole loop", 0, 10000)
     disturbed_mm: float = _field(2.0, "a neighbour whose apex moved more than this was disturbed (mm)", 0.0, 100.0)
     detector: str = _field("analytic", "grasp detector", choices=("analytic", "vgn"))
+    uproot_control: str = _field(
+        "open-loop", "open-loop: the arm replays the plan MPPI made in the master; closed-loop: MPPI re-plans every "
+                     "control period from a master re-synchronised with the robot's sensing (needs mppi.engine "
+                     "mujoco)", choices=("open-loop", "closed-loop"))
 
 
 _SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,
@@ -492,6 +496,10 @@ class Config(Sectioned):
         for key, roll in (("mppi.rollout_physics_dt_s", self.mppi.rollout_physics_dt_s),
                           ("mujoco.rollout_physics_dt_s", self.mujoco.rollout_physics_dt_s)):
             _check_rollout_step(self, key, roll, where)
+        if self.harvest.uproot_control == "closed-loop" and self.mppi.engine != "mujoco":
+            raise ConfigError(f"{where}: harvest.uproot_control = closed-loop re-synchronises the master every "
+                              f"control period, which only the MuJoCo engine does: set mppi.engine = mujoco "
+                              f"(not {self.mppi.engine})")
 
 
 Config.SECTIONS = _SECTIONS

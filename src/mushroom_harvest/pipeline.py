@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from .config import Config, ConfigError
+from .panda import PARK_Q
 from .scene import Scene, scene_from_dict
 from .task import grasp_opening_m, grip_command_N, grip_point
 
@@ -88,12 +89,14 @@ class Pick:
     place: int | None = None             # index of the target's place in the record of attempts
     verdict: str = ""                    # the robot's own: rooted | freed and held | freed and dropped
     sensed: dict[str, Any] = field(default_factory=dict)   # its readings after the lift and before the drop
+    closed_loop: dict[str, Any] | None = None               # the closed-loop uproot's record
     peak_grip_force_N: float = 0.0       # on the target's cap, the whole pick, peak over physics steps
     collateral_detached: list[int] = field(default_factory=list)
     collateral_during: dict[int, str] = field(default_factory=dict)   # the segment each was torn out in
     disturbed: list[int] = field(default_factory=list)
     grip_peaks_N: dict[int, float] = field(default_factory=dict)   # fingers on each true cap, peak per physics step
     grip_over_f_safe_s: dict[int, float] = field(default_factory=dict)   # and the time each spent above f_safe
+    grip_peak_during: dict[int, str] = field(default_factory=dict)       # the segment each peak fell in
     max_tracking_error_rad: float = 0.0
     segments_s: dict[str, float] = field(default_factory=dict)   # duration of each executed segment
     uproot_stretch: float = 1.0          # time stretch the arm's limits forced on the plan's uproot
@@ -109,7 +112,7 @@ class Pick:
     def from_json(cls, data: dict[str, Any]) -> Pick:
         """A pick from ``to_json`` after a JSON round trip (which turns int keys into strings)."""
         d = dict(data)
-        for key in ("grip_peaks_N", "grip_over_f_safe_s", "collateral_during"):
+        for key in ("grip_peaks_N", "grip_over_f_safe_s", "collateral_during", "grip_peak_during"):
             d[key] = {int(k): v for k, v in d.get(key, {}).items()}
         return cls(**d)
 
@@ -254,6 +257,8 @@ class Motion:
     uproot: Any
     segments: list[Any]
     target_spec: Any
+    master: Any = None         # the Real2Sim scene the plan was made in
+    plan_cfg: Any = None       # and the master's configuration (closed loop re-plans with both)
 
 
 class RunRecorder:
@@ -477,9 +482,9 @@ class HarvestLoop:
             target_spec = master.mushrooms[index]
             self.note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
             t0 = time.perf_counter()
+            plan_cfg = planning_config(cfg, choice.held)
             try:
-                plan = plan_uprooting(master, index, planning_config(cfg, choice.held), seed=self.seed * 1000 + k,
-                                      workers=self.workers)
+                plan = plan_uprooting(master, index, plan_cfg, seed=self.seed * 1000 + k, workers=self.workers)
             except ConfigError as exc:
                 pick.times_s["plan"] = time.perf_counter() - t0
                 pick.status, pick.reason = "plan failed", str(exc)
@@ -505,7 +510,7 @@ class HarvestLoop:
                 pick.status, pick.reason = "unreachable", str(exc)
                 return None
         pick.times_s["motion"] = time.perf_counter() - t0
-        return Motion(plan, uproot, segments, target_spec)
+        return Motion(plan, uproot, segments, target_spec, master, plan_cfg)
 
     # -- line 10, and the judge
     def execute(self, pick: Pick, choice: Choice, motion: Motion) -> None:
@@ -519,16 +524,57 @@ class HarvestLoop:
         self.note(f"pick {pick.index + 1}: executing")
         t0 = time.perf_counter()
         log = ExecutionLog()
-        marks = run_segments(world, motion.segments, log, self.frame, pick.sensed)
-        self.recorder.executed(pick, motion.segments)
+        if self.cfg.harvest.uproot_control == "closed-loop":
+            executed, marks = self.closed_loop(pick, motion, log)
+        else:
+            executed = motion.segments
+            marks = run_segments(world, executed, log, self.frame, pick.sensed)
+        self.recorder.executed(pick, executed)
         pick.times_s["execute_wall"] = time.perf_counter() - t0
-        pick.segments_s = {seg.name: round(seg.duration_s, 3) for seg in motion.segments}
-        pick.uproot_stretch = next((seg.notes.get("time_stretch", 1.0) for seg in motion.segments
+        for seg in executed:
+            pick.segments_s[seg.name] = round(pick.segments_s.get(seg.name, 0.0) + seg.duration_s, 3)
+        pick.uproot_stretch = next((seg.notes.get("time_stretch", 1.0) for seg in executed
                                     if seg.name == "uproot"), 1.0)
         self.sensed_verdict(pick, target.apex)
         self.judge(pick, log, marks, before)
         self.recorder.outcome(pick, log, marks, motion.uproot, self.cfg.gripper.f_safe_N)
         self.note(f"pick {pick.index + 1}: {pick.status}")
+
+    def closed_loop(self, pick: Pick, motion: Motion, log: Any) -> tuple[list[Any], list[tuple[str, float]]]:
+        """The pick with a closed-loop uproot (``closed_loop``): approach, descent and close as
+        planned, the uproot re-planned every control period, then the carry planned from where the
+        uproot left the arm. Returns the executed segments and their start times."""
+        from .closed_loop import closed_loop_uproot
+        from .motion.pick import carry_segments, free_move
+        from .sim.arm import ArmModel, UnreachableError
+
+        world, cfg = self.world, self.cfg
+        upto = next(i for i, seg in enumerate(motion.segments) if seg.name == "uproot")
+        executed = list(motion.segments[:upto])
+        marks = run_segments(world, executed, log, self.frame, pick.sensed)
+        marks.append(("uproot", world.sim.time_s))
+        target = motion.target_spec
+        others = [s for s in motion.master.mushrooms if s.id != target.id]
+        with ArmModel(cfg, world.base, self.perceived, motion.master.mushrooms) as model:
+            self.note(f"pick {pick.index + 1}: closed-loop uproot")
+            rec = closed_loop_uproot(world, model, motion.master, target.id, motion.plan_cfg, cfg,
+                                     seed=self.seed * 1000 + pick.index, workers=self.workers, log=log,
+                                     frame=self.frame, holds=holds, executed=executed,
+                                     warm_start=np.asarray(motion.plan.log.actions))
+            pick.closed_loop = rec.to_json()
+            pick.times_s["closed_loop"] = rec.wall_s
+            try:
+                carry = carry_segments(model, rec.q_end, rec.tcp_end, rec.quat_end,
+                                       max(rec.grip_end_N, motion.uproot.initial_grip_N), target, cfg, others)
+            except UnreachableError as exc:
+                pick.reason = f"the carry from where the closed loop ended could not be planned: {exc}"
+                try:
+                    carry = [free_move(model, rec.q_end, PARK_Q, cfg, "park", cfg.gripper.max_opening_m)]
+                    carry[0].open_to_m = cfg.gripper.max_opening_m
+                except UnreachableError:
+                    carry = []
+        marks += run_segments(world, carry, log, self.frame, pick.sensed)
+        return executed + carry, marks
 
     def sensed_verdict(self, pick: Pick, apex: np.ndarray) -> None:
         """The robot's own verdict from its readings (module docstring); the rescan settles a pick
@@ -561,8 +607,8 @@ class HarvestLoop:
             pick.robot_s = log.sim_s
             _judge(world, pick, log, record, attached_before, self.cfg)
             for i in pick.collateral_detached:
-                when = record.detach_time_s.get(i, 0.0)
-                pick.collateral_during[i] = next((name for name, t in reversed(marks) if t <= when), "?")
+                pick.collateral_during[i] = _segment_at(marks, record.detach_time_s.get(i, 0.0))
+            pick.grip_peak_during = {i: _segment_at(marks, t) for i, t in record.peak_time_s.items()}
 
     # -- the run's records
     def checkpoint(self, wall_s: float) -> None:
@@ -644,6 +690,11 @@ class HarvestLoop:
         ok = sum(1 for m in mushrooms if m["harvested"] and not m["bruised"])
         return HarvestResult(self.scene, self.truth, self.picks, mushrooms, len(torn),
                              ok / len(mushrooms) if mushrooms else 0.0, wall_s, end_reason, self.frames)
+
+
+def _segment_at(marks: list[tuple[str, float]], t_s: float) -> str:
+    """The segment running at simulation time ``t_s`` (``marks``: each segment's start)."""
+    return next((name for name, t in reversed(marks) if t < t_s), "?")
 
 
 def holds(reading: dict[str, Any]) -> bool:

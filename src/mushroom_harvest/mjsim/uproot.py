@@ -354,7 +354,8 @@ class MjUprootSim:
         i = self.index
         origin, axis, axis_local = self._stem_frame(i, st[..., self._base[i]])
         out[..., CAP] = origin + self._grip_height * axis
-        out[..., Q["grip_N"]] = traj.touch[:, ends].sum(axis=-1)
+        # the squeeze's peak over the period's physics steps (a bruise is a peak at any step)
+        out[..., Q["grip_N"]] = traj.touch.sum(axis=-1)[:, :horizon * n_sub].reshape(k, horizon, n_sub).max(axis=-1)
         fs = traj.fail_step[:, i]
         attached = ((fs[:, None] < 0) | (fs[:, None] > ends[None, :])) & self.attached_all[i]
         axial, bend, tors = self._stress_parts(i, st[..., self._chain[i]])
@@ -408,6 +409,42 @@ class MjUprootSim:
         self.grip_N = float(q[0, -1, Q["grip_cmd_N"]])
         self._last_quantities = q[0, -1].copy()
         return q[0, -1]
+
+    # -- closed loop: the master re-synchronised from the robot's sensing
+    def next_flange(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where ``action`` would take the master's flange target in one control period: position
+        and orientation [x, y, z, w] (what the real arm is commanded to)."""
+        *_, pos, quat = self._flange_path(np.asarray(action, dtype=float)[None, None], 1)
+        return pos[0].copy(), quat[0].copy()
+
+    def follow(self, flange_pos: np.ndarray, flange_quat: np.ndarray, twist: np.ndarray, grip_N: float) -> np.ndarray:
+        """One control period of the master with its hand moved along the *real* hand's path: the
+        flange target goes in a straight line (and a slerp) to the sensed pose, the grip as commanded,
+        and the hand's velocity is the sensed one. The cap and the roots follow by the master's own
+        physics. Returns the quantities."""
+        um = self.master_model
+        n_sub = round(self.cfg.sim.control_dt_s / um.model.opt.timestep)
+        s = np.arange(1, n_sub + 1) / n_sub
+        q0, q1 = np.asarray(self.target_quat, dtype=float), np.asarray(flange_quat, dtype=float)
+        if float(q0 @ q1) < 0.0:
+            q1 = -q1
+        rel = Rotation.from_quat(q1) * Rotation.from_quat(q0).inv()
+        quats = (Rotation.from_rotvec(s[:, None] * rel.as_rotvec()[None]) * Rotation.from_quat(q0)).as_quat()
+        fpos = (self.target_pos + s[:, None] * (np.asarray(flange_pos) - self.target_pos))[None]
+        grip = np.array([[float(grip_N)]])
+        control = self._controls(um, grip, fpos, quats[None][..., [3, 0, 1, 2]], n_sub)
+        traj, _ = self.simulate(um, self._master_data, self.physics, control)
+        q = self._quantities(traj, grip, n_sub)
+        self._advance(traj, um)
+        self.twist = np.asarray(twist, dtype=float).copy()
+        self.target_pos, self.target_quat = np.asarray(flange_pos, dtype=float).copy(), q1.copy()
+        self.grip_N = float(grip_N)
+        self._last_quantities = q[0, -1].copy()
+        return q[0, -1]
+
+    def set_yield_stress(self, yield_stress_Pa: float) -> None:
+        """The target root's S_y in the master and its rollouts (an online estimate)."""
+        self._yield[self.index] = float(yield_stress_Pa)
 
     def _advance(self, traj: Trajectory, um: UprootModel) -> None:
         """Make the last recorded state the master's, and record the roots that failed."""

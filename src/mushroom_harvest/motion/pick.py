@@ -178,6 +178,40 @@ def grasp_yaw(model: ArmModel, grasp_tcp: np.ndarray, yaw_rad: float, q_seed: np
     raise UnreachableError(f"no top-down grasp yaw fits: {first_reason}")
 
 
+def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, grip_N: float,
+                   target: MushroomSpec, cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
+    """Lift, retreat, drop and park from where an uproot left the arm (``q_end``, TCP ``end_p`` with
+    hand orientation ``end_q``), carrying with ``grip_N`` or ``harvest.carry_grip_N``, whichever is
+    larger (the plan may relax the grip once the cap hangs still; the transport shakes it more)."""
+    h = cfg.harvest
+    # high enough that the mushroom hanging from the fingers clears every other mushroom's top
+    hang = target.stem_height + target.cap_height
+    tops = [float(np.asarray(sp.apex)[2]) for sp in others]
+    lift_z = max(end_p[2], model.bed.casing_height + h.lift_clear_m, max(tops, default=0.0) + hang + 0.01)
+    lift_p = np.array([end_p[0], end_p[1], lift_z])
+    model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
+    model.ignored = {target.id}
+    # it starts where the plan left the hand, next to the neighbours: contact-free is the test
+    segments = [cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0)]
+    model.carry(target)
+    hold = max(grip_N, h.carry_grip_N)
+    segments[-1].grip_N = np.full(len(segments[-1].t), hold)
+    yaw = float(Rotation.from_quat(end_q).as_euler("xyz")[2])
+    drop_tcp = np.array([h.drop_x_m, h.drop_y_m, model.bed.casing_height + h.drop_z_m])
+    q_drop = model.ik(drop_tcp, top_down(drop_tcp, yaw).orientation, segments[-1].q[-1], restarts=4)
+    segments.append(free_move(model, segments[-1].q[-1], q_drop, cfg, "retreat", None))
+    segments[-1].grip_N = np.full(len(segments[-1].t), hold)
+    model.carry(None)
+    segments.append(Segment("drop", np.array([0.0, 1e-3]), np.stack([q_drop] * 2), np.zeros((2, 7)),
+                            open_to_m=cfg.gripper.max_opening_m, hold_s=DROP_WAIT_S))
+    segments.append(free_move(model, q_drop, PARK_Q, cfg, "park", cfg.gripper.max_opening_m))
+    for seg in segments:
+        bad = check_limits(seg.t, seg.q, seg.qd)
+        if bad:
+            raise UnreachableError(f"the {seg.name} segment breaks the Panda's {', '.join(bad)} limits")
+    return segments
+
+
 def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: MushroomSpec,
                   cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
     """Every segment of one pick, from the arm's configuration ``q_now``; raises UnreachableError.
@@ -216,31 +250,8 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
     corner_mm = float(polyline_distance(pos, np.array([w.position for w in plan.waypoints])).max() * 1e3)
     segments.append(Segment("uproot", t_up, q_up, qd_up, grip_N=grip,
                             notes={"time_stretch": stretch, "blend_s": n_blend * dt, "blend_offset_mm": corner_mm}))
-    # lift clear, then carry to the bin
-    end_p, end_q = pos[-1], quat[-1]
-    # high enough that the mushroom hanging from the fingers clears every other mushroom's top
-    hang = target.stem_height + target.cap_height
-    tops = [float(np.asarray(sp.apex)[2]) for sp in others]
-    lift_z = max(end_p[2], model.bed.casing_height + h.lift_clear_m, max(tops, default=0.0) + hang + 0.01)
-    lift_p = np.array([end_p[0], end_p[1], lift_z])
-    model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
-    model.ignored = {target.id}
-    # it starts where the plan left the hand, next to the neighbours: contact-free is the test
-    segments.append(cartesian_line(model, q_up[-1], end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0))
-    model.carry(target)
-    # carry with the plan's last grip, but never less than the start grip or harvest.carry_grip_N
-    # (the plan may relax the grip once the cap hangs still; the arm's transport shakes it more)
-    hold = max(float(grip[-1]), plan.initial_grip_N, h.carry_grip_N)
-    segments[-1].grip_N = np.full(len(segments[-1].t), hold)
-    yaw = float(Rotation.from_quat(end_q).as_euler("xyz")[2])
-    drop_tcp = np.array([h.drop_x_m, h.drop_y_m, model.bed.casing_height + h.drop_z_m])
-    q_drop = model.ik(drop_tcp, top_down(drop_tcp, yaw).orientation, segments[-1].q[-1], restarts=4)
-    segments.append(free_move(model, segments[-1].q[-1], q_drop, cfg, "retreat", None))
-    segments[-1].grip_N = np.full(len(segments[-1].t), hold)
-    model.carry(None)
-    segments.append(Segment("drop", np.array([0.0, 1e-3]), np.stack([q_drop] * 2), np.zeros((2, 7)),
-                            open_to_m=cfg.gripper.max_opening_m, hold_s=DROP_WAIT_S))
-    segments.append(free_move(model, q_drop, PARK_Q, cfg, "park", cfg.gripper.max_opening_m))
+    segments += carry_segments(model, q_up[-1], pos[-1], quat[-1], max(float(grip[-1]), plan.initial_grip_N),
+                               target, cfg, others)
     for seg in segments:
         bad = check_limits(seg.t, seg.q, seg.qd)
         if bad:

@@ -118,6 +118,7 @@ class TruthRecord:
     which roots failed when."""
 
     peak_grip_N: dict[int, float] = field(default_factory=dict)
+    peak_time_s: dict[int, float] = field(default_factory=dict)     # when (simulation clock)
     over_f_safe_s: dict[int, float] = field(default_factory=dict)
     detached: list[int] = field(default_factory=list)
     detach_time_s: dict[int, float] = field(default_factory=dict)
@@ -213,6 +214,7 @@ class RealWorld:
         for mid, f in caps.items():
             if f > rec.peak_grip_N.get(mid, 0.0):
                 rec.peak_grip_N[mid] = f
+                rec.peak_time_s[mid] = self.sim.time_s
             if f > f_safe:
                 rec.over_f_safe_s[mid] = rec.over_f_safe_s.get(mid, 0.0) + dt_s
         return fingers
