@@ -1,6 +1,6 @@
 """``mushroom-harvest detect INPUT --out DIR``: perception on a user's own recorded data.
 
-INPUT is a point-cloud file or a recording folder; nothing is simulated.
+INPUT is a point-cloud file, a recording folder or a ROS bag; nothing is simulated.
 
 **Point cloud** (``.ply`` or ``.pcd``, with or without normals and colours, any frame, metres or
 millimetres: ``--units m|mm``). It is downsampled to one point per ``detect.voxel_m`` voxel
@@ -35,7 +35,16 @@ centimetres), a TSDF fuses them (``fusion.fuse``) over the region the recording 
 whose points over the casing agree with the other views (within ``AGREE_M``) less than half as
 often as the median view's is refused by name: its pose is not where its image was taken.
 
-**Both**: the casing plane (RANSAC) and the side the caps stand on are found from the data
+**ROS bag** (``rosbag.py``; ROS 1 ``.bag``, ROS 2 folder with ``metadata.yaml``, ``.db3`` or
+``.mcap``): a ``sensor_msgs/msg/PointCloud2`` topic gives its last message as a point cloud, in the
+message's frame; a depth ``sensor_msgs/msg/Image`` topic (16UC1 mm, 32FC1 m) with its
+``CameraInfo`` and the camera's TF (``--tf-topic``, default /tf, and /tf_static) gives a recording,
+each image posed by the TF chain from its tree's root to the image's frame at the nearest samples,
+``--max-frames`` images (default 30) evenly spaced over the topic. ``--topic`` and
+``--info-topic`` choose where the bag has several candidates; a missing or ambiguous topic is a
+one-line error listing the bag's topics.
+
+**All**: the casing plane (RANSAC) and the side the caps stand on are found from the data
 (``bedframe.py``), the points are moved into that bed frame (casing plane z = 0, z up), heights
 are measured from a polynomial casing surface (an uneven casing), and ``estimate.py`` finds every
 mushroom. VGN's 30 cm TSDF cube is placed over the *best region for grasping*: the position
@@ -378,12 +387,28 @@ def detect_recording(rec: Recording, cfg: PerceptionConfig | None = None, seed: 
 
 
 def detect(path: str | Path, units: str = "m", cfg: PerceptionConfig | None = None, seed: int = 0,
-           progress: Callable[[str], None] | None = None) -> DetectResult:
-    """Read INPUT (a .ply/.pcd cloud or a recording folder) and detect every mushroom."""
-    from .inputs import read_cloud, read_recording
+           progress: Callable[[str], None] | None = None, topic: str | None = None, info_topic: str | None = None,
+           tf_topic: str | None = None, max_frames: int | None = None) -> DetectResult:
+    """Read INPUT (a .ply/.pcd cloud, a recording folder or a ROS bag) and detect every mushroom.
+    ``topic``, ``info_topic``, ``tf_topic`` (default /tf) and ``max_frames`` (default
+    ``rosbag.MAX_FRAMES``; 0 = all) choose what a bag gives (``rosbag.py``)."""
+    from .inputs import Cloud, read_cloud, read_recording
+    from .rosbag import MAX_FRAMES, is_bag, read_bag
 
     path = Path(path)
     clock = _Clock(progress)
+    if is_bag(path):
+        frames = MAX_FRAMES if max_frames is None else max_frames
+        data, name = read_bag(path, units, topic, info_topic, tf_topic, frames)
+        clock.lap("read")
+        if isinstance(data, Cloud):
+            return detect_cloud(data, cfg, seed, where=f"{path} {name}", clock=clock)
+        return detect_recording(data, cfg, seed, clock=clock)
+    given = [opt for opt, v in (("--topic", topic), ("--info-topic", info_topic), ("--tf-topic", tf_topic),
+                                ("--max-frames", max_frames)) if v is not None]
+    if given:
+        raise ConfigError(f"{path}: {', '.join(given)} apply to ROS bags only (a .bag or .mcap file, or a folder "
+                          f"with metadata.yaml)")
     if path.is_dir():
         rec = read_recording(path, units)
         clock.lap("read")
@@ -500,9 +525,19 @@ STAGE_NAMES = ("read", "downsample", "bed frame", "icp", "fusion", "estimation",
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="configuration file (YAML); its perception: section applies")
 @click.option("--no-plot", is_flag=True, help="skip detections.png")
+@click.option("--topic", default=None,
+              help="ROS bag: the PointCloud2 or depth Image topic (default: the bag's only one)")
+@click.option("--info-topic", "info_topic", default=None,
+              help="ROS bag: the depth images' CameraInfo topic (default: the image topic's sibling camera_info, "
+                   "or the bag's only one)")
+@click.option("--tf-topic", "tf_topic", default=None,
+              help="ROS bag: the TF topic with the camera poses  [default: /tf; /tf_static is read too]")
+@click.option("--max-frames", "max_frames", type=click.IntRange(min=0), default=None,
+              help="ROS bag: depth images used, evenly spaced over the topic; 0 = all  [default: 30]")
 def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, truth_path: str | None,
-               truth_transform: str | None, seed: int, config_path: str | None, no_plot: bool) -> None:
-    """Detect mushrooms in your own point cloud (.ply/.pcd) or depth recording folder."""
+               truth_transform: str | None, seed: int, config_path: str | None, no_plot: bool, topic: str | None,
+               info_topic: str | None, tf_topic: str | None, max_frames: int | None) -> None:
+    """Detect mushrooms in your own point cloud (.ply/.pcd), depth recording folder or ROS bag."""
     cfg = load_config(config_path).perception
     if voxel_m is not None:
         cfg = cfg.replace(detect={"voxel_m": voxel_m})
@@ -510,7 +545,8 @@ def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, tru
     t_truth = load_transform(truth_transform, units) if truth_transform else None
     if t_truth is not None and truth is None:
         raise ConfigError("--truth-transform needs --truth")
-    result = detect(input_path, units, cfg, seed)
+    result = detect(input_path, units, cfg, seed, topic=topic, info_topic=info_topic, tf_topic=tf_topic,
+                    max_frames=max_frames)
     metrics = write_detect_outputs(result, Path(out), str(input_path), units, cfg, truth, t_truth, plot=not no_plot)
     times = "  ".join(f"{k} {v:.2f} s" for k, v in result.times_s.items())
     click.echo(f"{len(result.detections)} mushrooms detected in {result.kind} {input_path} "

@@ -1,5 +1,8 @@
 """Reading a user's recorded data: point-cloud files and recording folders (``detect``'s inputs).
 
+ROS bags (a ``PointCloud2`` topic gives a ``Cloud``, depth images with ``CameraInfo`` and ``/tf``
+a ``Recording``) are read by ``rosbag.py``.
+
 Point clouds: ``.ply`` or ``.pcd`` (Open3D's readers; ASCII or binary, with or without normals and
 colours), coordinates in any frame, in metres or millimetres (``units``). Everything downstream
 works in metres: a millimetre cloud is scaled by 0.001 on reading, and "the input frame" means
@@ -62,11 +65,13 @@ class Cloud:
 
 @dataclass(frozen=True)
 class Recording:
-    """Depth frames with their poses (``DepthFrame.pose`` = T_input_camera, metres)."""
+    """Depth frames with their poses (``DepthFrame.pose`` = T_input_camera, metres), the folder or
+    bag they came from, and where each frame came from (its image file, or its bag message), for
+    errors that name a frame."""
 
     folder: Path
     frames: list[DepthFrame]
-    files: list[Path]
+    files: list[Path | str]
 
 
 def unit_scale(units: str) -> float:
@@ -306,7 +311,8 @@ def read_recording(folder: str | Path, units: str = "m") -> Recording:
     items = data.get("frames")
     if not isinstance(items, list) or not items:
         raise ConfigError(f"{where}: frames: expected a non-empty list of {{depth, pose}}")
-    frames, files = [], []
+    frames: list[DepthFrame] = []
+    files: list[Path | str] = []
     for i, item in enumerate(items):
         at = f"{where}: frames[{i}]"
         if not isinstance(item, dict) or set(item) != {"depth", "pose"}:
