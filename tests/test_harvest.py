@@ -177,6 +177,8 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     assert n >= 1 and stopped["end_reason"].startswith("interrupted") and len(stopped["pick_log"]) == n
     assert any(p["files"].get("executed") for p in stopped["pick_log"])
     assert f"Pick {n}" in (run / "report.html").read_text()
+    made = json.loads((run / "run.json").read_text())      # how the run was made, stopped or not
+    assert made["status"] == "stopped" and made["config"]["mppi"]["samples"] == 16 and made["options"]["seed"] == 1
     r = subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", "harvest", "--resume", str(run),
                         "--workers", "1", "--no-video"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
@@ -184,3 +186,6 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     assert not done["end_reason"].startswith("interrupted") and done["picks"] >= n
     assert done["pick_log"][:n] == stopped["pick_log"]
     assert done["wall_s"] > stopped["wall_s"]
+    made = json.loads((run / "run.json").read_text())
+    assert made["status"] == "completed" and made["previous"][0]["status"] == "stopped"
+    assert made["config"] == made["previous"][0]["config"]   # the resume ran with the record's configuration

@@ -170,6 +170,64 @@ from .perception.detect import detect_cmd  # noqa: E402
 cli.add_command(detect_cmd)
 
 
+# ----------------------------------------------------------------------------- every command
+
+def _with_settings_and_record(cmd: click.Command) -> None:
+    """Give ``cmd`` a repeatable ``--set section.key=value`` (validated as the YAML is, applied on top
+    of ``--config`` by every ``load_config`` of the run) and, where it writes into an ``--out`` run
+    folder (or resumes a ``--resume`` one), a ``run.json`` there (``provenance``) however the run ends."""
+    import functools
+    import time
+
+    from . import provenance
+    from .config import settings
+
+    cmd.params.append(click.Option(["--set", "sets"], multiple=True, metavar="SECTION.KEY=VALUE",
+                                   help="override one configuration value (repeatable), e.g. --set mppi.samples=30"))
+    outs = [p for p in cmd.params if p.name in ("out", "resume_dir") and isinstance(p.type, click.Path)
+            and not p.type.file_okay]   # run folders (not a single output file: a bed, a checkpoint)
+    callback = cmd.callback
+    assert callback is not None
+
+    @functools.wraps(callback)
+    def run(*args: Any, sets: tuple[str, ...] = (), **kwargs: Any) -> Any:
+        t0, status = time.perf_counter(), "failed"
+        with settings(sets):
+            provenance.forget_config()
+            try:
+                out = callback(*args, **kwargs)
+                status = "completed"
+                return out
+            except (KeyboardInterrupt, click.exceptions.Abort):
+                status = "stopped"
+                raise
+            finally:
+                target = next(((p, kwargs[p.name]) for p in outs if kwargs.get(p.name)), None)
+                # a run that failed before it wrote anything (bad input) leaves no folder behind
+                if target is not None and (status != "failed" or Path(target[1]).exists()):
+                    _, where = target
+                    try:
+                        cfg = provenance.noted_config() or load_config(kwargs.get("config_path"))
+                    except ConfigError:   # the run failed on its configuration: record it without one
+                        cfg = None
+                    options = {**kwargs, "set": list(sets)}
+                    record = provenance.run_record(cfg, options, time.perf_counter() - t0, status)
+                    provenance.write_run_json(Path(where) / provenance.RUN_FILE, record)
+
+    cmd.callback = run
+
+
+def _every_command(group: click.Group) -> list[click.Command]:
+    out: list[click.Command] = []
+    for sub in group.commands.values():
+        out += _every_command(sub) if isinstance(sub, click.Group) else [sub]
+    return out
+
+
+for _cmd in _every_command(cli):
+    _with_settings_and_record(_cmd)
+
+
 _STOPPED_BY: list[int] = []
 
 

@@ -19,9 +19,11 @@ Run ``mushroom-harvest config show`` to print every key with its meaning.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import re
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar, get_type_hints
@@ -621,11 +623,51 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(f"{path}:{at} not valid YAML/JSON ({problem})") from None
 
 
+#: ``--set section.key=value`` overrides of the running command (``settings``), applied by
+#: ``load_config`` on top of the file (or the defaults), in the order given.
+_SETTINGS: list[tuple[str, dict[str, Any]]] = []
+
+
+def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
+    """``section.key=value`` (or ``section.sub.key=value``) as ``(section, {key: value})``; the value
+    is read as YAML (``0.3``, ``1e4``, ``mujoco``), then validated as a file's would be."""
+    where = f"--set {text}"
+    name, sep, raw = text.partition("=")
+    parts = name.strip().split(".")
+    if not sep or len(parts) < 2 or not all(parts):
+        raise ConfigError(f"{where}: expected section.key=value (for instance --set mppi.samples=30)")
+    try:
+        value = yaml.load(raw, Loader=_Loader) if raw.strip() else raw
+    except yaml.YAMLError:
+        value = raw
+    for key in reversed(parts[1:]):
+        value = {key: value}
+    return parts[0], value
+
+
+@contextlib.contextmanager
+def settings(texts: Sequence[str]) -> Iterator[None]:
+    """Apply ``--set`` overrides to every ``load_config`` inside the block (a command's run)."""
+    parsed = [parse_setting(t) for t in texts]
+    for text, (section, change) in zip(texts, parsed, strict=True):
+        try:
+            Config().replace(**{section: change})     # a bad key or value fails here, in one line
+        except ConfigError as exc:
+            raise ConfigError(f"--set {text}: {str(exc).removeprefix('config: ')}") from None
+    _SETTINGS.extend(parsed)
+    try:
+        yield
+    finally:
+        del _SETTINGS[len(_SETTINGS) - len(parsed):]
+
+
 def load_config(path: str | Path | None) -> Config:
-    """Load a configuration file; ``None`` gives the defaults."""
-    if path is None:
-        return Config()
-    return Config.from_dict(read_yaml(path), where=str(path))
+    """Load a configuration file (``None``: the defaults), then the running command's ``--set``
+    overrides."""
+    cfg = Config() if path is None else Config.from_dict(read_yaml(path), where=str(path))
+    for section, change in _SETTINGS:
+        cfg = cfg.replace(**{section: change})
+    return cfg
 
 
 def save_config(cfg: Config, path: str | Path) -> None:

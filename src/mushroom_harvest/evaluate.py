@@ -66,6 +66,7 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
     the same seed); write each bed's run folder, ``eval.json`` and ``eval.png`` under ``root``."""
     import numpy as np
 
+    from .provenance import RUN_FILE, run_record, write_run_json
     from .report.harvest import plot_eval, write_json
 
     rng = np.random.default_rng(seed)
@@ -77,7 +78,10 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
         folder = root / f"bed_{b:03d}"
         folder.mkdir(parents=True, exist_ok=True)
         scene.save(folder / "bed.yaml")
+        t0 = time.perf_counter()
         summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}")
+        write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles},
+                                                     time.perf_counter() - t0))
         summary["bed"] = b
         per_bed.append(summary)
         if echo is not None:

@@ -15,14 +15,16 @@ from .scene import load_scene
 
 def configured(config_path: str | None, samples: int | None, detector: str | None,
                engine: str | None = None) -> Config:
-    cfg = load_config(config_path) if config_path else Config()
+    from .provenance import note_config
+
+    cfg = load_config(config_path)
     if engine is not None:
         cfg = cfg.replace(mppi={"engine": engine})
     if samples is not None:
         cfg = cfg.replace(mppi={"samples": samples})
     if detector is not None:
         cfg = cfg.replace(harvest={"detector": detector})
-    return cfg
+    return note_config(cfg)
 
 
 def echo_summary(summary: dict[str, Any], out: str) -> None:
@@ -81,7 +83,11 @@ def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | N
         if scene_path is not None or config_path is not None or out not in (None, resume_dir):
             raise ConfigError("--resume continues a run with its own bed, configuration and folder: "
                               "give it without --scene, --config or another --out")
+        from .pipeline import read_resume
+        from .provenance import note_config
+
         note_stop_hint(resume_dir, True)
+        note_config(Config.from_dict(read_resume(Path(resume_dir))["config"], where=f"{resume_dir}: config"))
         summary = run_harvest(None, None, Path(resume_dir), seed, video, workers, resume=True)
         echo_summary(summary, resume_dir)
         return

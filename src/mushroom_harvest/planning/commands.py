@@ -58,7 +58,9 @@ def _configured(config_path: str | None, friction: float | None, samples: int | 
     changes: dict[str, dict[str, Any]] = {"mppi": mppi}
     if friction is not None:
         changes["mushroom"] = {"cap_lateral_friction": friction}
-    return cfg.replace(**changes)
+    from ..provenance import note_config
+
+    return note_config(cfg.replace(**changes))
 
 
 def _camera(scene: Scene, target: int) -> Any:
