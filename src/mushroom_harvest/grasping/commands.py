@@ -30,8 +30,11 @@ def grasps_json(grasps: list[Grasp], selection: TargetSelection | None) -> dict[
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the scan's noise and pose errors")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None, help="parameters (YAML)")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="output folder")
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
+              help="also write a Rerun recording (.rrd): the cloud, the detections, every grasp and the chosen "
+                   "target, the bed file's mushrooms")
 def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int, config_path: str | None,
-              out: str) -> None:
+              out: str, rerun_path: str | None = None) -> None:
     """Scan a bed, detect grasps and choose the target (Algorithm 1 lines 2-6).
 
     Writes DIR/grasps.json (ranked grasps and the target), DIR/detections.json (the perception's
@@ -40,10 +43,14 @@ def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int,
     from ..perception.perceive import scan_scene
     from .plot import plot_grasps
 
+    if rerun_path is not None:
+        from ..report.recording import check_rrd_path
+
+        check_rrd_path(rerun_path)
     scene = load_scene(scene_path)
     cfg = load_config(config_path)
     det = make_detector(detector, checkpoint, cfg)
-    result = scan_scene(scene, seed=seed)
+    result = scan_scene(scene, cfg.perception, seed=seed)
     grasps = det.detect(result.fusion, result.detections)
     sel = select_target(grasps, result.detections)
     o = Path(out)
@@ -57,6 +64,14 @@ def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int,
     click.echo(f"{len(result.detections)} mushrooms detected, {len(grasps)} grasps ({detector})")
     click.echo("no grasp matches a detected mushroom" if sel is None else f"target: {sel.reason}")
     click.echo(f"wrote {out}/grasps.json, detections.json, target.json, grasps.png")
+    if rerun_path is not None:
+        from ..report.recording import Recording
+
+        with Recording(rerun_path, name=f"grasp {scene_path} ({detector})") as rec:
+            rec.log_scene(scene)
+            rec.log_perception(result)
+            rec.log_grasps(grasps, sel, result.detections)
+        click.echo(f"wrote {rerun_path}")
 
 
 @click.command("grasp-data")

@@ -20,11 +20,19 @@ from .perceive import STAGES, scan_scene, write_outputs
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="configuration file (YAML); its perception: section applies")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="output folder")
-def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_path: str | None, out: str) -> None:
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
+              help="also write a Rerun recording (.rrd): the cloud, the TSDF surface, the views, the detections "
+                   "and the bed file's mushrooms")
+def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_path: str | None, out: str,
+             rerun_path: str | None = None) -> None:
     """Scan a bed with the simulated depth camera, fuse (ICP + TSDF) and estimate every mushroom."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    if rerun_path is not None:
+        from ..report.recording import check_rrd_path
+
+        check_rrd_path(rerun_path)
     scene = load_scene(scene_path)
     cfg = load_config(config_path).perception
     if not noise:
@@ -50,3 +58,10 @@ def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_
                    f"cap diameter error median {metrics['cap_diameter_error_mm']['median']} mm")
     click.echo(f"wrote {out}/detections.json, cloud.ply, tsdf.npy, detections.png"
                + (", metrics.json" if metrics is not None else ""))
+    if rerun_path is not None:
+        from ..report.recording import Recording
+
+        with Recording(rerun_path, name=f"scan {scene_path}") as rec:
+            rec.log_scene(scene)
+            rec.log_perception(result)
+        click.echo(f"wrote {rerun_path}")

@@ -534,10 +534,18 @@ STAGE_NAMES = ("read", "downsample", "bed frame", "icp", "fusion", "estimation",
               help="ROS bag: the TF topic with the camera poses  [default: /tf; /tf_static is read too]")
 @click.option("--max-frames", "max_frames", type=click.IntRange(min=0), default=None,
               help="ROS bag: depth images used, evenly spaced over the topic; 0 = all  [default: 30]")
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
+              help="also write a Rerun recording (.rrd), in the bed frame: the cloud estimation saw, VGN's TSDF "
+                   "surface, the views, the detections (and --truth's mushrooms)")
 def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, truth_path: str | None,
                truth_transform: str | None, seed: int, config_path: str | None, no_plot: bool, topic: str | None,
-               info_topic: str | None, tf_topic: str | None, max_frames: int | None) -> None:
+               info_topic: str | None, tf_topic: str | None, max_frames: int | None,
+               rerun_path: str | None = None) -> None:
     """Detect mushrooms in your own point cloud (.ply/.pcd), depth recording folder or ROS bag."""
+    if rerun_path is not None:
+        from ..report.recording import check_rrd_path
+
+        check_rrd_path(rerun_path)
     cfg = load_config(config_path).perception
     if voxel_m is not None:
         cfg = cfg.replace(detect={"voxel_m": voxel_m})
@@ -559,3 +567,12 @@ def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, tru
                    f"cap diameter error median {metrics['cap_diameter_error_mm']['median']} mm")
     click.echo(f"wrote {out}/detections.json, detections.png, tsdf.npy, tsdf.json, cloud.ply"
                + (", metrics.json" if metrics is not None else ""))
+    if rerun_path is not None:
+        from ..report.recording import Recording
+
+        with Recording(rerun_path, name=f"detect {input_path}") as rec:
+            if truth is not None and truth.mushrooms:
+                t_it = np.eye(4) if t_truth is None else t_truth
+                rec.log_scene(truth_in_bed_frame(truth, t_it, result.frame), tray=False)
+            rec.log_perception(result)
+        click.echo(f"wrote {rerun_path}")

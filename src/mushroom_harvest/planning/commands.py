@@ -85,17 +85,25 @@ def _camera(scene: Scene, target: int) -> Any:
               help="physics engine of the planner (default: config mppi.engine)")
 @click.option("--video/--no-video", default=False, help="render the master simulation to DIR/plan.mp4 (PyBullet)")
 @click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
+              help="also write a Rerun recording (.rrd): the master's TCP, cap and hand over sim_time, each MPPI "
+                   "update's sampled TCP paths coloured by cost, the grip, stress and cost time series")
 def plan_cmd(scene_path: str | None, target: int | None, friction: float | None, samples: int | None,
              horizon: int | None, seed: int, workers: int | None, config_path: str | None, engine: str | None,
-             video: bool, out: str) -> None:
+             video: bool, out: str, rerun_path: str | None = None) -> None:
     """Plan the uprooting of one mushroom with MPPI; write plan.json, plan.png (and plan.mp4)."""
+    if rerun_path is not None:
+        from ..report.recording import check_rrd_path
+
+        check_rrd_path(rerun_path)
     cfg = _configured(config_path, friction, samples, horizon, engine)
     scene, target_id = _scene_and_target(scene_path, target)
     bar, callback = _progress_bar(f"planning mushroom {target_id}")
     with bar:
         result = plan_uprooting(scene, target_id, cfg, seed=seed,
                                 workers=cfg.mppi.workers if workers is None else workers, progress=callback,
-                                video_every=2 if video else 0, camera=_camera(scene, target_id) if video else None)
+                                video_every=2 if video else 0, camera=_camera(scene, target_id) if video else None,
+                                record_samples=rerun_path is not None)
     from ..report.plots import write_plan
 
     write_plan(result, Path(out), video)
@@ -103,6 +111,13 @@ def plan_cmd(scene_path: str | None, target: int | None, friction: float | None,
              if result.detached else "not detached")
     click.echo(f"{state}; peak grip {result.peak_grip_force_N:.2f} N (f_safe {result.f_safe_N} N); "
                f"planning {result.planning_wall_s:.1f} s for {result.sim_time_s:.2f} s; wrote {out}/plan.json")
+    if rerun_path is not None:
+        from ..report.recording import Recording
+
+        with Recording(rerun_path, name=f"plan mushroom {target_id}") as rec:
+            rec.log_scene(scene)
+            rec.log_plan(result)
+        click.echo(f"wrote {rerun_path}")
 
 
 def abtest_summary(results: dict[str, list[PlanResult]], f_safe_N: float) -> dict[str, Any]:

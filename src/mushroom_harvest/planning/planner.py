@@ -41,10 +41,40 @@ ENGINES: tuple[str, ...] = ("mujoco", "pybullet")
 #: progress(step, total_steps, executed step cost, von Mises stress (Pa), detached)
 Progress = Callable[[int, int, float, float, bool], None]
 
+#: At most this many of an update's K rollouts are kept when ``record_samples`` is on.
+MAX_RECORDED_SAMPLES = 16
+
+
+@dataclass(frozen=True)
+class RolloutSamples:
+    """Some of one MPPI update's rollouts, as the master's TCP would have moved along them (kept
+    with ``PlanOptions.record_samples``, for a 3D view of what the planner weighed)."""
+
+    t_s: float            # the update's master time, from the plan's start (s)
+    tcp: np.ndarray       # (k, T + 1, 3) TCP path of each kept sample, the master's TCP first (m)
+    cost: np.ndarray      # (k,) their discounted total costs S (what MPPI ranks; env.last_terms' total)
+    index: np.ndarray     # (k,) their indices among the update's K samples
+    best: int             # the row of the lowest-cost sample of the update (always kept)
+
+
+def sample_record(t_s: float, start_tcp: np.ndarray, quantities: np.ndarray, costs: np.ndarray, best_index: int,
+                  limit: int = MAX_RECORDED_SAMPLES) -> RolloutSamples:
+    """``limit`` of an update's rollouts (quantities (K, T, Q), costs (K,)): evenly spread over
+    the K samples (the zero-noise mean, sample 0, among them) and the lowest-cost one."""
+    K = len(costs)
+    spread = np.linspace(0, K - 1, min(K, max(limit - 1, 1))).round().astype(int)
+    keep = np.unique(np.append(spread, best_index))
+    paths = np.asarray(quantities)[keep][:, :, TCP]
+    start = np.broadcast_to(np.asarray(start_tcp, dtype=float), (len(keep), 1, 3))
+    tcp = np.concatenate([start, paths], axis=1).astype(np.float32)
+    return RolloutSamples(float(t_s), tcp, np.asarray(costs, dtype=float)[keep], keep,
+                          int(np.flatnonzero(keep == best_index)[0]))
+
 
 @dataclass
 class PlanLog:
-    """The master's trajectory: one row per control step, the start state first."""
+    """The master's trajectory: one row per control step, the start state first; ``samples``
+    holds one ``RolloutSamples`` per MPPI update when they are recorded (else stays empty)."""
 
     t_s: list[float] = field(default_factory=list)
     quantities: list[np.ndarray] = field(default_factory=list)
@@ -52,6 +82,7 @@ class PlanLog:
     best_cost: list[float] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
     frame_t_s: list[float] = field(default_factory=list)
+    samples: list[RolloutSamples] = field(default_factory=list)
 
     def array(self) -> np.ndarray:
         return np.asarray(self.quantities)
@@ -104,13 +135,14 @@ class PlanResult:
 def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, workers: int = 0,
                    progress: Progress | None = None, video_every: int = 0, run_full: bool = False,
                    camera: Any = None, stop_after_detach_s: float | None = None,
-                   engine: str | None = None) -> PlanResult:
+                   engine: str | None = None, record_samples: bool = False) -> PlanResult:
     """Plan the uprooting of ``target_id``; ``run_full`` carries on to the time limit after the
     goal is reached (for benchmarks); ``video_every`` > 0 renders the master every n steps;
     ``stop_after_detach_s`` ends the plan that long after the root failed, before the goal (the
     harvesting loop lifts the freed mushroom with a motion of its own). ``engine`` is the physics
     engine of the master and its rollouts (``ENGINES``): PyBullet's rollouts run in ``workers``
-    processes, MuJoCo's in as many threads of one batched C rollout; None: ``mppi.engine``."""
+    processes, MuJoCo's in as many threads of one batched C rollout; None: ``mppi.engine``.
+    ``record_samples`` keeps some of every update's rollouts in ``log.samples`` (``RolloutSamples``)."""
     wall0 = time.perf_counter()
     engine = cfg.mppi.engine if engine is None else engine
     nworkers = resolve_workers(workers)
@@ -121,7 +153,7 @@ def plan_uprooting(scene: Scene, target_id: int, cfg: Config, seed: int = 0, wor
         raise ConfigError(f"--video renders the PyBullet master: add --engine pybullet (planning in {engine}, "
                           "plan without --video)")
     opts = PlanOptions(seed=seed, workers=nworkers, progress=progress, video_every=video_every, camera=camera,
-                       run_full=run_full, stop_after_detach_s=stop_after_detach_s)
+                       run_full=run_full, stop_after_detach_s=stop_after_detach_s, record_samples=record_samples)
     try:
         return _plan(master, sub, target_id, cfg, opts, wall0)
     finally:
@@ -172,6 +204,7 @@ class PlanOptions:
     camera: Any = None                      # the renderer of those frames
     run_full: bool = False                  # carry on to the time limit after the goal
     stop_after_detach_s: float | None = None
+    record_samples: bool = False            # keep some of each update's rollouts (PlanLog.samples)
 
 
 def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, opts: PlanOptions, wall0: float) -> PlanResult:
@@ -207,6 +240,9 @@ def _plan(master: Any, sub: Scene, target_id: int, cfg: Config, opts: PlanOption
         for k in range(steps):
             result = mppi.update(env)
             planner_s += result.stats.arithmetic_s + result.stats.sample_s
+            if opts.record_samples and env.last_quantities is not None:
+                log.samples.append(sample_record(log.t_s[-1], log.quantities[-1][TCP], env.last_quantities,
+                                                 result.costs, result.stats.best_index))
             q = master.apply(result.action)
             if q[Q["attached"]] < 0.5 and not narrowed:
                 mppi, narrowed = after_detach(mppi, cfg, opts.seed, result.action), True
@@ -267,4 +303,4 @@ def _result(master: Any, cfg: Config, opts: PlanOptions, log: PlanLog, t_start: 
         initial_grip_N=master.start_grip_N, engine=master.engine)
 
 
-__all__ = ["ENGINES", "QUANTITY_NAMES", "PlanLog", "PlanOptions", "PlanResult", "plan_uprooting"]
+__all__ = ["ENGINES", "QUANTITY_NAMES", "PlanLog", "PlanOptions", "PlanResult", "RolloutSamples", "plan_uprooting"]
