@@ -24,10 +24,18 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
     """Scan -> detect -> grasp -> select -> Real2Sim -> MPPI -> IK/RRT -> execute -> drop -> rescan,
     on a one-mushroom bed with true parameters perturbed; judged by the real world's ground truth."""
     from mushroom_harvest.pipeline import harvest
+    from mushroom_harvest.report.recording import summarize
 
     cfg = CFG.replace(mppi={"samples": 16, "horizon": 10})
-    result = harvest(_small_bed(), cfg, seed=0, out=tmp_path, workers=1)
+    result = harvest(_small_bed(), cfg, seed=0, out=tmp_path, workers=1, rerun=tmp_path / "run.rrd")
     s = result.summary()
+    rec = summarize(tmp_path / "run.rrd")        # read back with Rerun's own reader
+    for entity in ("/world/scan/cloud", "/world/detections/apex", "/world/grasps/chosen", "/world/real/hand",
+                   "/world/real/arm", "/world/plan/pick_01/samples", "/world/plan/pick_01/tcp",
+                   "/plots/real/finger_0_N", "/plots/grip/grip_N", "/plots/cost/total"):
+        assert entity in rec.entities, entity
+    lo, hi = rec.time_range()                    # one timeline, simulated seconds: the whole run
+    assert lo < 0.5 and hi >= result.picks[0].robot_s
     assert len(s["mushrooms"]) == 1
     m = s["mushrooms"][0]
     assert m["harvested"], s["pick_log"]

@@ -129,16 +129,19 @@ def sim_cmd(config_path: str | None, scene_path: str | None, target: int | None,
 @click.option("--video/--no-video", default=True, show_default=True)
 @click.option("--engine", type=click.Choice(["mujoco", "pybullet"]), default=None,
               help="physics engine of the planner (default: config mppi.engine)")
-def demo_cmd(out: str, samples: int | None, seed: int, video: bool, engine: str | None) -> None:
+@click.option("--rerun/--no-rerun", "rerun", default=True, show_default=True,
+              help="write OUT/harvest.rrd, a Rerun recording of the run")
+def demo_cmd(out: str, samples: int | None, seed: int, video: bool, engine: str | None, rerun: bool) -> None:
     """The main job: the whole harvesting loop (Algorithm 1) on the bed shipped with the package.
-    Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome)
-    and OUT/harvest.mp4 (the real-world run)."""
+    Writes OUT/summary.json, OUT/report.html (every pick: scan, detections, grasp, plan, outcome),
+    OUT/harvest.mp4 (the real-world run) and OUT/harvest.rrd (the run in 3D, for the Rerun viewer)."""
     from .evaluate import demo_scene, run_harvest
     from .harvest_commands import configured, echo_summary, note_stop_hint
 
     cfg = configured(None, samples, None, engine)
     note_stop_hint(out, True)
-    summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo")
+    summary = run_harvest(demo_scene(), cfg, Path(out), seed, video, None, label="demo",
+                          rerun=Path(out) / "harvest.rrd" if rerun else None)
     echo_summary(summary, out)
 
 

@@ -6,6 +6,7 @@ with a live status line and its run folder (``run_harvest``), many generated bed
 from __future__ import annotations
 
 import json
+import os
 import time
 from importlib import resources
 from pathlib import Path
@@ -24,10 +25,10 @@ def demo_scene() -> Scene:
 
 
 def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, video: bool, workers: int | None,
-                label: str = "harvest", resume: bool = False) -> dict[str, Any]:
+                label: str = "harvest", resume: bool = False, rerun: Path | None = None) -> dict[str, Any]:
     """The loop with a live status line; writes summary.json and report.html into ``out`` after every
     pick, harvest.mp4 at the end. ``resume``: continue the run recorded in ``out`` (``scene`` and
-    ``cfg`` are then the record's, and None is fine)."""
+    ``cfg`` are then the record's, and None is fine). ``rerun``: also a Rerun recording there."""
     from rich.console import Console
 
     from .pipeline import harvest, resume_harvest, write_atomic
@@ -43,10 +44,11 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
                 console.log(msg)
 
         if resume:
-            result = resume_harvest(out, progress=note, workers=workers)
+            result = resume_harvest(out, progress=note, workers=workers, rerun=rerun)
         else:
             assert scene is not None and cfg is not None
-            result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers)
+            result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers,
+                             rerun=rerun)
     summary = json.loads((out / "summary.json").read_text())   # the loop's last record of the run
     video_name = None
     if result.frames:
@@ -55,7 +57,10 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
 
         write_video(out / "harvest.mp4", result.frames, fps=1.0 / VIDEO_PERIOD_S)
         video_name = "harvest.mp4"
-        write_atomic(out / "report.html", report_html(summary, video_name))
+    if rerun is not None:
+        summary["recording"] = os.path.relpath(rerun, out)
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2, default=float))
+    write_atomic(out / "report.html", report_html(summary, video_name))
     return summary
 
 

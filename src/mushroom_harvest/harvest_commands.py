@@ -34,7 +34,9 @@ def echo_summary(summary: dict[str, Any], out: str) -> None:
                f"collateral {summary['collateral_detached']}; {t['total']:.1f} s per mushroom "
                f"({t['computation']:.1f} s computing, {t['robot_motion']:.1f} s robot); wall {summary['wall_s']:.0f} s")
     click.echo(f"wrote {out}/summary.json, report.html" + (", harvest.mp4" if Path(out, "harvest.mp4").exists()
-                                                           else ""))
+                                                           else "")
+               + (f"; the 3D recording {summary['recording']} opens with: rerun {Path(out, summary['recording'])}"
+                  if summary.get("recording") else ""))
 
 
 _common = [
@@ -72,9 +74,11 @@ def note_stop_hint(out: str, resumable: bool) -> None:
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="run folder (required with --scene)")
 @click.option("--resume", "resume_dir", type=click.Path(file_okay=False, exists=True), default=None,
               help="continue the interrupted run in this folder (its bed, configuration and seed)")
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
+              help="also write a Rerun recording of the run (FILE.rrd)")
 def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | None, detector: str | None,
                 workers: int | None, config_path: str | None, engine: str | None, out: str | None,
-                resume_dir: str | None) -> None:
+                resume_dir: str | None, rerun_path: str | None) -> None:
     """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left.
 
     The summary, the report and a resume record are written after every pick: a run stopped with
@@ -88,7 +92,8 @@ def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | N
 
         note_stop_hint(resume_dir, True)
         note_config(Config.from_dict(read_resume(Path(resume_dir))["config"], where=f"{resume_dir}: config"))
-        summary = run_harvest(None, None, Path(resume_dir), seed, video, workers, resume=True)
+        summary = run_harvest(None, None, Path(resume_dir), seed, video, workers, resume=True,
+                              rerun=_rrd(rerun_path))
         echo_summary(summary, resume_dir)
         return
     if scene_path is None or out is None:
@@ -96,8 +101,16 @@ def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | N
     cfg = configured(config_path, samples, detector, engine)
     scene = load_scene(scene_path)
     note_stop_hint(out, True)
-    summary = run_harvest(scene, cfg, Path(out), seed, video, workers)
+    summary = run_harvest(scene, cfg, Path(out), seed, video, workers, rerun=_rrd(rerun_path))
     echo_summary(summary, out)
+
+
+def _rrd(path: str | None) -> Path | None:
+    if path is None:
+        return None
+    from .report.recording import check_rrd_path
+
+    return Path(check_rrd_path(path))
 
 
 @click.command("eval")

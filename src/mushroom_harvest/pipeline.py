@@ -66,6 +66,7 @@ VERDICTS = ("rooted", "freed and held", "freed and dropped")
 VERDICT_OF_STATUS = {"harvested": "freed and held", "lost": "freed and dropped", "not detached": "rooted"}
 RESUME_FILE = "resume.json"
 VIDEO_PERIOD_S = 0.1
+RERUN_PERIOD_S = 0.02    # the real world's bodies on a Rerun recording this often (simulated s)
 #: The video's camera: (look-at point (m), distance (m), yaw, pitch (deg)); the bed, the Panda beside it
 #: (``harvest.arm_base_x_m`` = -0.55) and the bin (``drop_x_m``, ``drop_y_m``) all in one frame.
 VIDEO_VIEW = ((-0.2, 0.0, 0.22), 1.35, 50.0, -28.0)
@@ -173,15 +174,17 @@ def _same_place(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, video: bool = False,
-            progress: Progress | None = None, workers: int | None = None, resume: bool = False) -> HarvestResult:
+            progress: Progress | None = None, workers: int | None = None, resume: bool = False,
+            rerun: Path | None = None) -> HarvestResult:
     """Run Algorithm 1 on ``scene`` (its materials perturbed to the true ones) until done.
 
     With ``out``, the summary, the report and the resume record are written after every pick, so an
     interrupted run (KeyboardInterrupt, which the command line also raises on SIGTERM) leaves all
-    that its finished picks did; ``resume`` continues the run recorded in ``out`` (``resume_harvest``)."""
+    that its finished picks did; ``resume`` continues the run recorded in ``out`` (``resume_harvest``).
+    ``rerun``: a Rerun recording (.rrd) of the run (``RunRecorder``)."""
     wall0 = time.perf_counter()
     end_reason = "attempt limit reached"
-    with HarvestLoop(scene, cfg, seed, RunRecorder(out), progress, workers, video) as loop:
+    with HarvestLoop(scene, cfg, seed, RunRecorder(out, rerun), progress, workers, video) as loop:
         if resume:
             wall0 -= loop.replay()
         try:
@@ -207,7 +210,8 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
         return result
 
 
-def resume_harvest(out: Path, progress: Progress | None = None, workers: int | None = None) -> HarvestResult:
+def resume_harvest(out: Path, progress: Progress | None = None, workers: int | None = None,
+                   rerun: Path | None = None) -> HarvestResult:
     """Continue the run recorded in ``out`` (``resume.json``): the same bed, configuration and seed;
     the finished picks' executed motions replayed into a fresh real world (checked against the
     record), the loop's record of attempts restored, then the loop goes on from the next pass."""
@@ -215,7 +219,7 @@ def resume_harvest(out: Path, progress: Progress | None = None, workers: int | N
     scene = scene_from_dict(record["scene"], where=f"{out}/{RESUME_FILE}: scene")
     cfg = Config.from_dict(record["config"], where=f"{out}/{RESUME_FILE}: config")
     return harvest(scene, cfg, seed=int(record["seed"]), out=out, video=bool(record["video"]), progress=progress,
-                   workers=workers, resume=True)
+                   workers=workers, resume=True, rerun=rerun)
 
 
 def read_resume(out: Path) -> dict[str, Any]:
@@ -266,9 +270,41 @@ class RunRecorder:
     motion) goes through here, into ``out/pick_NN/``, and is listed in the pick's ``files``; after
     every pick, ``summary.json``, ``report.html`` and ``resume.json``; ``out`` None writes nothing."""
 
-    def __init__(self, out: Path | None) -> None:
+    def __init__(self, out: Path | None, rerun: Path | None = None) -> None:
         self.out = out
         self.summary: dict[str, Any] | None = None   # the last one written
+        self.rerun_path = rerun
+        self.rec: Any = None          # the open Rerun recording (report.recording.Recording), if any
+        self._last_bodies = -1.0
+
+    def open(self, label: str) -> None:
+        if self.rerun_path is not None:
+            from .report.recording import Recording
+
+            self.rec = Recording(self.rerun_path, name=label)
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.close()
+            self.rec = None
+
+    def world(self, world: Any) -> None:
+        """The real world's bodies and the robot's sensing on the recording, every ``RERUN_PERIOD_S``
+        of simulated time (an observer's view, as the video's: the judge's truth opened for it)."""
+        if self.rec is None or world.sim.time_s - self._last_bodies < RERUN_PERIOD_S - 1e-9:
+            return
+        t = self._last_bodies = world.sim.time_s
+        links = world.world.p.getLinkStates(world.arm.body.uid, list(range(world.arm.body.num_joints)))
+        arm = np.array([world.arm.base.position] + [ls[4] for ls in links])
+        with world.judging():
+            caps = world.apexes()
+        self.rec.log_bodies(t, {"hand": world.gripper.pose()}, path="world/real")
+        self.rec.log_bodies(t, {f"mushroom_{i}": a for i, a in caps.items()}, path="world/real/mushrooms")
+        self.rec.log_strip("world/real/arm", t, arm)
+        sensed = world.sense()
+        for i, f in enumerate(sensed.finger_force_N):
+            self.rec.log_scalar(f"plots/real/finger_{i}_N", t, float(f))
+        self.rec.log_scalar("plots/real/width_mm", t, sensed.width_m * 1e3)
 
     def checkpoint(self, loop: HarvestLoop, summary: dict[str, Any], video: str | None = None) -> None:
         """The run's summary, report and resume record as of the last finished pick (atomically)."""
@@ -317,13 +353,24 @@ class RunRecorder:
         assert self.out is not None
         return self.out / f"pick_{pick.index + 1:02d}"
 
-    def scan(self, pick: Pick, scan: Any, dets: list[Any]) -> None:
+    def scan(self, pick: Pick, scan: Any, dets: list[Any], t_s: float) -> None:
         if self.out is not None:
             pick.files.update(_write_scan(self._folder(pick), scan, dets))
+        if self.rec is not None:
+            self.rec.log_perception(scan, t_s=t_s)
+            self.rec.log_event(t_s, f"pick {pick.index + 1}: scan, {len(scan.detections)} detections")
 
-    def grasps(self, pick: Pick, scan: Any, dets: list[Any], grasps: list[Any], selection: Any) -> None:
+    def grasps(self, pick: Pick, scan: Any, dets: list[Any], grasps: list[Any], selection: Any, t_s: float) -> None:
         if self.out is not None:
             pick.files.update(_write_grasps(self._folder(pick), scan, dets, grasps, selection))
+        if self.rec is not None:
+            self.rec.log_grasps(grasps, selection, dets, t_s=t_s)
+
+    def executed_plan(self, pick: Pick, plan: Any, uproot_start_s: float) -> None:
+        """The master's plan on the recording, from when the real uproot began."""
+        if self.rec is not None:
+            self.rec.log_plan(plan, t0_s=uproot_start_s, path=f"world/plan/pick_{pick.index + 1:02d}")
+            self.rec.log_event(uproot_start_s, f"pick {pick.index + 1}: uproot ({pick.status})")
 
     def plan(self, pick: Pick, plan: Any) -> None:
         if self.out is not None:
@@ -376,14 +423,18 @@ class HarvestLoop:
         self.camera = SimulatedDepthCamera(self.world.world, self.cfg.perception,
                                            seed=np.random.SeedSequence([self.seed, 11]))
         self.view = OrbitCamera(*VIDEO_VIEW, width=480, height=360)
+        self.recorder.open(f"harvest, seed {self.seed}")
         self.frame()
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self.recorder.close()
         self.world.close()
 
     def frame(self) -> None:
-        """A video frame of the real world, every ``VIDEO_PERIOD_S`` of its time."""
+        """A video frame of the real world, every ``VIDEO_PERIOD_S`` of its time (and its bodies on
+        the Rerun recording)."""
+        self.recorder.world(self.world)
         if self.video and self.world.sim.time_s - self._last_frame >= VIDEO_PERIOD_S - 1e-9:
             self.frames.append(self.view.rgb(self.world.world))
             self._last_frame = self.world.sim.time_s
@@ -420,7 +471,7 @@ class HarvestLoop:
         pick = Pick(index=len(self.picks), detections=len(keep))
         self.picks.append(pick)
         pick.times_s["scan"] = t_scan
-        self.recorder.scan(pick, scan, [scan.detections[i] for i in keep])
+        self.recorder.scan(pick, scan, [scan.detections[i] for i in keep], self.world.sim.time_s)
         self.perceived = scan.perceived_bed(self.cell)
         return pick
 
@@ -451,7 +502,7 @@ class HarvestLoop:
         pick.place = place
         with self.world.judging():   # the judge notes the true mushroom aimed at (scoring only)
             pick.true_id = self.world.truth_of(target.apex, TRUTH_MATCH_M)
-        self.recorder.grasps(pick, scan, dets, grasps, selection)
+        self.recorder.grasps(pick, scan, dets, grasps, selection, self.world.sim.time_s)
         return Choice(dets, selection, place, self.held_at.get(place, 0))
 
     # -- lines 7-9
@@ -484,7 +535,8 @@ class HarvestLoop:
             t0 = time.perf_counter()
             plan_cfg = planning_config(cfg, choice.held)
             try:
-                plan = plan_uprooting(master, index, plan_cfg, seed=self.seed * 1000 + k, workers=self.workers)
+                plan = plan_uprooting(master, index, plan_cfg, seed=self.seed * 1000 + k, workers=self.workers,
+                                      record_samples=self.recorder.rec is not None)
             except ConfigError as exc:
                 pick.times_s["plan"] = time.perf_counter() - t0
                 pick.status, pick.reason = "plan failed", str(exc)
@@ -538,6 +590,7 @@ class HarvestLoop:
         self.sensed_verdict(pick, target.apex)
         self.judge(pick, log, marks, before)
         self.recorder.outcome(pick, log, marks, motion.uproot, self.cfg.gripper.f_safe_N)
+        self.recorder.executed_plan(pick, motion.plan, dict(marks)["uproot"])
         self.note(f"pick {pick.index + 1}: {pick.status}")
 
     def closed_loop(self, pick: Pick, motion: Motion, log: Any) -> tuple[list[Any], list[tuple[str, float]]]:

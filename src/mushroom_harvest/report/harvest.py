@@ -35,6 +35,15 @@ def write_report(summary: dict[str, Any], out: Path, video: str | None = None) -
     return path
 
 
+def _rerun_version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("rerun-sdk")
+    except metadata.PackageNotFoundError:
+        return "<the version that wrote it>"
+
+
 def report_html(summary: dict[str, Any], video: str | None = None) -> str:
     """The report page of a harvest ``summary``."""
     rows = "".join(
@@ -58,6 +67,13 @@ def report_html(summary: dict[str, Any], video: str | None = None) -> str:
     ]
     if video:
         parts.append(f'<video src="{html.escape(video)}" controls style="max-width:100%"></video>')
+    if summary.get("recording"):
+        rrd = html.escape(summary["recording"])
+        parts.append(f"<p>3D recording of the run: <a href='{rrd}'>{rrd}</a> (the fused clouds, detections, "
+                     "grasps, the real world's hand, arm and mushrooms, each plan's master with its sampled hand "
+                     "paths, and the forces over time, on one timeline in simulated seconds). Open it with the "
+                     f"Rerun viewer of the same version: <code>pip install rerun-sdk=={_rerun_version()}</code>, "
+                     f"then <code>rerun {rrd}</code>.</p>")
     sensing = summary.get("sensing")
     if sensing:
         parts.append(f"<p>The robot's own verdicts (from its joint, flange and fingertip sensors and the rescan) "

@@ -294,6 +294,11 @@ class Recording:
         self.rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t)],
                               columns=rr.Scalars.columns(scalars=v))
 
+    def log_strip(self, path: str, t_s: float | None, points: np.ndarray, color: tuple[int, int, int] = (200, 200, 200),
+                  radius_m: float = 0.004) -> None:
+        """A polyline (an arm's links, say) at ``t_s``."""
+        self._log(path, rr.LineStrips3D([np.asarray(points, dtype=float)], colors=color, radii=radius_m), t_s)
+
     def log_event(self, t_s: float | None, text: str, level: str = "INFO") -> None:
         """A line of text on the ``events`` log."""
         self._events = True
