@@ -312,11 +312,13 @@ def test_cloud_round_trip_through_a_random_transform_in_millimetres(tmp_path: Pa
     ply = tmp_path / "bed.ply"
     write_cloud(ply, apply(t, raw_cloud(frames, registered=True)), units="mm")
     out = tmp_path / "out"
-    result = CliRunner().invoke(detect_cmd, [str(ply), "--units", "mm", "--out", str(out)])
+    from mushroom_harvest.cli import cli  # the command as users get it (with --set and run.json)
+
+    result = CliRunner().invoke(cli, ["detect", str(ply), "--units", "mm", "--out", str(out)])
     assert result.exit_code == 0, result.output
     doc = json.loads((out / "detections.json").read_text())
-    assert sorted(p.name for p in out.iterdir()) == ["cloud.ply", "detections.json", "detections.png", "tsdf.json",
-                                                    "tsdf.npy"]
+    assert sorted(p.name for p in out.iterdir()) == ["cloud.ply", "detections.json", "detections.png", "run.json",
+                                                    "tsdf.json", "tsdf.npy"]
     dets = doc["mushrooms"]
     assert all(set(d) == {"id", "apex", "axis", "cap_diameter", "score"} for d in dets)
     recall, apex, axis, diam = _in_input_frame_errors(dets, scene, t)

@@ -24,7 +24,6 @@ from mushroom_harvest.perception.camera import (
     depth_from_buffer,
     stereo_sigma_m,
 )
-from mushroom_harvest.perception.commands import scan_cmd
 from mushroom_harvest.perception.estimate import (
     Detection,
     estimate_mushrooms,
@@ -250,10 +249,12 @@ def test_scan_command_writes_the_files(tmp_path: Path) -> None:
     bed = tmp_path / "bed.yaml"
     generate_bed(3, seed=5).save(bed)
     out = tmp_path / "scan"
-    result = CliRunner().invoke(scan_cmd, ["--scene", str(bed), "--views", "3", "--seed", "1", "--out", str(out)])
+    from mushroom_harvest.cli import cli  # the command as users get it (with --set and run.json)
+
+    result = CliRunner().invoke(cli, ["scan", "--scene", str(bed), "--views", "3", "--seed", "1", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in out.iterdir()) == ["cloud.ply", "detections.json", "detections.png",
-                                                    "metrics.json", "tsdf.npy"]
+                                                    "metrics.json", "run.json", "tsdf.npy"]
     dets = json.loads((out / "detections.json").read_text())["mushrooms"]
     assert dets and all(set(d) == {"apex", "axis", "cap_diameter", "score"} for d in dets)
     assert all(abs(np.linalg.norm(d["axis"]) - 1.0) < 1e-4 for d in dets)

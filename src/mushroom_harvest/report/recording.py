@@ -54,12 +54,12 @@ import rerun.blueprint as rrb
 from ..config import ConfigError
 
 if TYPE_CHECKING:
-    from ..grasping.grasp import Grasp
-    from ..grasping.select import TargetSelection
-    from ..perception.estimate import Detection
-    from ..perception.fusion import VgnGrid
-    from ..planning.planner import PlanResult
     from ..scene import Scene
+
+# What it draws (grasps, detections, the TSDF grid, plans) it reads by attribute only: importing
+# those packages here, even for type checking, would make ``report`` depend on the packages that
+# use it (perception's and grasping's commands write recordings).
+Grasp = TargetSelection = Detection = VgnGrid = PlanResult = Any
 
 TIMELINE = "sim_time"
 APPLICATION_ID = "mushroom_harvest"
