@@ -97,8 +97,8 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
     from .sim.arm import UnreachableError
 
     if plan_cfg.mppi.engine != "mujoco":
-        raise ConfigError("harvest.closed_loop re-synchronises the master every control period: it needs "
-                          f"mppi.engine = mujoco (not {plan_cfg.mppi.engine})")
+        raise ConfigError("harvest.uproot_control = closed-loop re-synchronises the master every control period: "
+                          f"it needs mppi.engine = mujoco (not {plan_cfg.mppi.engine})")
     wall0 = time.perf_counter()
     sub = planning_scene(master_scene, target_id)
     master = make_master("mujoco", sub, target_id, plan_cfg, workers)
@@ -194,9 +194,9 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
                 for path in since_fail:   # catch up with the real hand, the root holding as the real one did
                     q = master.follow(*path)
                     survived = max(survived, float(q[Q["von_mises_Pa"]]))
-                # the real root survived every stress of that path (as the master computes it)
-                master.set_yield_stress(max(master.yield_stress_Pa if np.isfinite(master.yield_stress_Pa) else 0.0,
-                                            YIELD_GAIN * survived))
+                # the real root survived every stress of that path (as the master computes it), the
+                # failure's included, which exceeded the S_y the master had
+                master.set_yield_stress(YIELD_GAIN * survived)
                 rec.restores.append({"t_s": round(world.sim.time_s - t0, 3), "pull_N": round(pull, 3),
                                      "yield_stress_Pa": round(master.yield_stress_Pa, 1),
                                      "still_attached": bool(master.attached)})
