@@ -197,3 +197,25 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     made = json.loads((run / "run.json").read_text())
     assert made["status"] == "completed" and made["previous"][0]["status"] == "stopped"
     assert made["config"] == made["previous"][0]["config"]   # the resume ran with the record's configuration
+
+
+def test_a_stop_mid_pick_keeps_the_last_finished_picks_resume_record(tmp_path) -> None:
+    """Stopped part-way through a pick (its attempt counted, the world moved), the run keeps the
+    resume record of its last finished pick, so that a resume replays to a bed that matches it."""
+    from mushroom_harvest.pipeline import RESUME_FILE, HarvestLoop, Pick, RunRecorder
+
+    with HarvestLoop(_small_bed(), CFG, 0, RunRecorder(tmp_path), None, 1, False) as loop:
+        loop.checkpoint(1.0)                           # as after the last finished pick
+        before = (tmp_path / RESUME_FILE).read_text()
+        loop.picks.append(Pick(index=0, detections=1))  # a pick under way ...
+        loop.tried.append((np.zeros(3), 1))            # ... that counted its attempt ...
+        loop.world.settle(0.05)                        # ... and moved the world
+        loop.interrupted(2.0)
+        assert (tmp_path / RESUME_FILE).read_text() == before
+        s = json.loads((tmp_path / "summary.json").read_text())
+        assert s["picks"] == 0 and s["end_reason"].startswith("interrupted") and s["wall_s"] == 2.0
+
+
+def test_resume_takes_no_other_configuration(tmp_path) -> None:
+    r = _run("harvest", "--resume", str(tmp_path), "--set", "mppi.samples=8")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--set" in r.stderr

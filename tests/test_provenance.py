@@ -20,6 +20,9 @@ def test_set_overrides_the_file_and_is_validated_like_it(tmp_path) -> None:
     assert (c.mppi.samples, c.perception.scan.views, c.harvest.uproot_control) == (30, 4, "closed-loop")
     assert load_config(cfg).mppi.samples == 40          # only inside the run
     assert parse_setting("cost.w_goal=1e4") == ("cost", {"w_goal": 1e4})
+    finer = ["sim.control_dt_s=0.004", "mppi.rollout_physics_dt_s=0.001", "mujoco.rollout_physics_dt_s=0.001"]
+    with settings(finer):          # a rule across keys sees all the overrides together
+        assert load_config(None).sim.control_dt_s == 0.004
     for bad, message in (("mppi.samples", "section.key=value"), ("mppi.samplez=3", "unknown key"),
                          ("mppi.samples=-1", "out of range"), ("nope.x=1", "unknown section")):
         with pytest.raises(ConfigError, match=message), settings([bad]):

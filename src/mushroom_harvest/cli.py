@@ -194,6 +194,9 @@ def _with_settings_and_record(cmd: click.Command) -> None:
 
     @functools.wraps(callback)
     def run(*args: Any, sets: tuple[str, ...] = (), **kwargs: Any) -> Any:
+        from .harvest_commands import STOP_HINT
+
+        STOP_HINT.clear()
         t0, status = time.perf_counter(), "failed"
         with settings(sets):
             provenance.forget_config()
@@ -210,12 +213,15 @@ def _with_settings_and_record(cmd: click.Command) -> None:
                 if target is not None and (status != "failed" or Path(target[1]).exists()):
                     _, where = target
                     try:
-                        cfg = provenance.noted_config() or load_config(kwargs.get("config_path"))
-                    except ConfigError:   # the run failed on its configuration: record it without one
-                        cfg = None
-                    options = {**kwargs, "set": list(sets)}
-                    record = provenance.run_record(cfg, options, time.perf_counter() - t0, status)
-                    provenance.write_run_json(Path(where) / provenance.RUN_FILE, record)
+                        try:
+                            cfg = provenance.noted_config() or load_config(kwargs.get("config_path"))
+                        except ConfigError:   # the run failed on its configuration: record it without one
+                            cfg = None
+                        options = {**kwargs, "set": list(sets)}
+                        record = provenance.run_record(cfg, options, time.perf_counter() - t0, status)
+                        provenance.write_run_json(Path(where) / provenance.RUN_FILE, record)
+                    except Exception as exc:   # the run's own outcome (and its exit code) comes first
+                        click.echo(f"warning: {where}/run.json not written ({exc})", err=True)
 
     cmd.callback = run
 

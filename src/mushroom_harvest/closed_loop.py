@@ -62,7 +62,7 @@ class ClosedLoopRecord:
     t_s: list[float] = field(default_factory=list)
     pull_N: list[float] = field(default_factory=list)          # sensed downward pull beyond the cap's weight
     master_attached: list[bool] = field(default_factory=list)
-    tcp_error_mm: list[float] = field(default_factory=list)    # real TCP vs where the action sent the master's
+    tcp_error_mm: list[float] = field(default_factory=list)    # real TCP vs where the arm was commanded
     restores: list[dict[str, float]] = field(default_factory=list)
     slowed: int = 0                                            # periods the joint speed limits cut short
     stop: str = ""
@@ -172,7 +172,9 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
             rec.t_s.append(world.sim.time_s - t0)
             rec.pull_N.append(pull)
             rec.master_attached.append(bool(q[Q["attached"]] > 0.5))
-            rec.tcp_error_mm.append(float(np.linalg.norm(real_tcp - tcp) * 1e3))
+            sent = model.fk(q_next)    # where the (limited) command put the hand
+            rec.tcp_error_mm.append(float(np.linalg.norm(real_tcp - (sent.position + TCP_OFFSET_M
+                                                                     * z_axis(sent.orientation))) * 1e3))
             if rec.tcp_error_mm[-1] > MAX_TCP_ERROR_MM:
                 rec.stop = f"the hand is {rec.tcp_error_mm[-1]:.0f} mm from where the plan sent it"
                 break

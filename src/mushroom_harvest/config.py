@@ -649,11 +649,14 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
 def settings(texts: Sequence[str]) -> Iterator[None]:
     """Apply ``--set`` overrides to every ``load_config`` inside the block (a command's run)."""
     parsed = [parse_setting(t) for t in texts]
-    for text, (section, change) in zip(texts, parsed, strict=True):
+    merged: dict[str, Any] = {}
+    for section, change in parsed:   # all together: a rule across keys sees every override
+        _merge(merged.setdefault(section, {}), change)
+    if parsed:
         try:
-            Config().replace(**{section: change})     # a bad key or value fails here, in one line
+            Config().replace(**merged)     # a bad key or value fails here, in one line
         except ConfigError as exc:
-            raise ConfigError(f"--set {text}: {str(exc).removeprefix('config: ')}") from None
+            raise ConfigError(f"--set {' --set '.join(texts)}: {str(exc).removeprefix('config: ')}") from None
     _SETTINGS.extend(parsed)
     try:
         yield
@@ -661,13 +664,29 @@ def settings(texts: Sequence[str]) -> Iterator[None]:
         del _SETTINGS[len(_SETTINGS) - len(parsed):]
 
 
+def _merge(into: dict[str, Any], change: dict[str, Any]) -> None:
+    for key, value in change.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
+
+
+def active_settings() -> list[tuple[str, dict[str, Any]]]:
+    """The running command's ``--set`` overrides (empty outside a ``settings`` block)."""
+    return list(_SETTINGS)
+
+
 def load_config(path: str | Path | None) -> Config:
     """Load a configuration file (``None``: the defaults), then the running command's ``--set``
-    overrides."""
+    overrides (applied together, so that rules across keys see all of them)."""
     cfg = Config() if path is None else Config.from_dict(read_yaml(path), where=str(path))
+    if not _SETTINGS:
+        return cfg
+    merged: dict[str, Any] = {}
     for section, change in _SETTINGS:
-        cfg = cfg.replace(**{section: change})
-    return cfg
+        _merge(merged.setdefault(section, {}), change)
+    return cfg.replace(**merged)
 
 
 def save_config(cfg: Config, path: str | Path) -> None:

@@ -83,10 +83,16 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
         folder = root / f"bed_{b:03d}"
         folder.mkdir(parents=True, exist_ok=True)
         scene.save(folder / "bed.yaml")
-        t0 = time.perf_counter()
-        summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}")
-        write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles},
-                                                     time.perf_counter() - t0))
+        t0, status = time.perf_counter(), "failed"
+        try:
+            summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}")
+            status = "completed"
+        except KeyboardInterrupt:
+            status = "stopped"
+            raise
+        finally:
+            write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles},
+                                                         time.perf_counter() - t0, status))
         summary["bed"] = b
         per_bed.append(summary)
         if echo is not None:

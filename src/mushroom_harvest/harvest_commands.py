@@ -84,9 +84,14 @@ def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | N
     The summary, the report and a resume record are written after every pick: a run stopped with
     Ctrl-C or SIGTERM keeps what it did, and --resume DIR continues it."""
     if resume_dir is not None:
-        if scene_path is not None or config_path is not None or out not in (None, resume_dir):
-            raise ConfigError("--resume continues a run with its own bed, configuration and folder: "
-                              "give it without --scene, --config or another --out")
+        from .config import active_settings
+
+        others = [opt for opt, v in (("--scene", scene_path), ("--config", config_path), ("--samples", samples),
+                                     ("--detector", detector), ("--engine", engine),
+                                     ("--set", active_settings() or None)) if v is not None]
+        if others or out not in (None, resume_dir):
+            raise ConfigError("--resume continues a run with its own bed, configuration and folder: give it "
+                              f"without {', '.join(others) or 'another --out'}")
         from .pipeline import read_resume
         from .provenance import note_config
 

@@ -306,8 +306,10 @@ class RunRecorder:
             self.rec.log_scalar(f"plots/real/finger_{i}_N", t, float(f))
         self.rec.log_scalar("plots/real/width_mm", t, sensed.width_m * 1e3)
 
-    def checkpoint(self, loop: HarvestLoop, summary: dict[str, Any], video: str | None = None) -> None:
-        """The run's summary, report and resume record as of the last finished pick (atomically)."""
+    def checkpoint(self, loop: HarvestLoop, summary: dict[str, Any], video: str | None = None,
+                   resume_record: bool = True) -> None:
+        """The run's summary, report and (``resume_record``) resume record as of the last finished
+        pick (atomically)."""
         from .report.harvest import report_html
 
         summary.update({"seed": loop.seed, "engine": loop.cfg.mppi.engine})
@@ -317,7 +319,8 @@ class RunRecorder:
         self.out.mkdir(parents=True, exist_ok=True)
         write_atomic(self.out / "summary.json", json.dumps(summary, indent=2, default=float))
         write_atomic(self.out / "report.html", report_html(summary, video))
-        write_atomic(self.out / RESUME_FILE, json.dumps(loop.record(), indent=2, default=float))
+        if resume_record:
+            write_atomic(self.out / RESUME_FILE, json.dumps(loop.record(), indent=2, default=float))
 
     def executed(self, pick: Pick, segments: list[Any]) -> None:
         """The segments as the real world ran them (``pick_NN/executed.npz``), for a resume to replay."""
@@ -414,7 +417,6 @@ class HarvestLoop:
         self.workers = cfg.mppi.workers if workers is None else workers
         self.world = RealWorld(self.truth, cfg)
         self._last_frame = -1.0
-        self._mushrooms: list[dict[str, Any]] = []       # the judge's per-mushroom verdicts at the last checkpoint
 
     def __enter__(self) -> HarvestLoop:
         from .perception.camera import SimulatedDepthCamera
@@ -428,8 +430,10 @@ class HarvestLoop:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.recorder.close()
-        self.world.close()
+        try:
+            self.recorder.close()
+        finally:
+            self.world.close()
 
     def frame(self) -> None:
         """A video frame of the real world, every ``VIDEO_PERIOD_S`` of its time (and its bodies on
@@ -524,7 +528,7 @@ class HarvestLoop:
         # own axis does not change its collision cylinder)
         with ArmModel(cfg, world.base, bed, master.mushrooms) as model:
             try:
-                yaw = grasp_yaw(model, grip_point(spec), yaw, world.arm.q(), grasp_opening_m(spec), spec.id,
+                yaw = grasp_yaw(model, grip_point(spec), yaw, world.sense().q_rad, grasp_opening_m(spec), spec.id,
                                 h.approach_height_m)
             except UnreachableError as exc:
                 pick.status, pick.reason = "unreachable", str(exc)
@@ -555,7 +559,7 @@ class HarvestLoop:
                 opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
                 duration_s=float(plan.log.t_s[-1]))
             try:
-                segments = pick_segments(model, world.arm.q(), uproot, target_spec, cfg,
+                segments = pick_segments(model, world.sense().q_rad, uproot, target_spec, cfg,
                                          [s for s in master.mushrooms if s.id != index])
             except UnreachableError as exc:
                 pick.times_s["motion"] = time.perf_counter() - t0
@@ -620,7 +624,7 @@ class HarvestLoop:
                 carry = carry_segments(model, rec.q_end, rec.tcp_end, rec.quat_end,
                                        max(rec.grip_end_N, motion.uproot.initial_grip_N), target, cfg, others)
             except UnreachableError as exc:
-                pick.reason = f"the carry from where the closed loop ended could not be planned: {exc}"
+                pick.closed_loop["carry"] = f"the carry from where the closed loop ended could not be planned: {exc}"
                 try:
                     carry = [free_move(model, rec.q_end, PARK_Q, cfg, "park", cfg.gripper.max_opening_m)]
                     carry[0].open_to_m = cfg.gripper.max_opening_m
@@ -670,13 +674,15 @@ class HarvestLoop:
         self.recorder.checkpoint(self, self.result("running", wall_s).summary())
 
     def interrupted(self, wall_s: float) -> None:
-        """The run was stopped: the records of its finished picks stay; the summary says so."""
+        """The run was stopped: the records of its finished picks stay; the summary says so. The
+        resume record stays the last finished pick's: the world, the attempts and the pending
+        verdicts may be part-way through the pick that was stopped."""
         self.picks = self.picks[:self.finished]
         summary = self.recorder.summary if self.recorder.summary is not None else \
             self.result("running", wall_s).summary()
         summary.update({"end_reason": f"interrupted after {self.finished} picks (resume with harvest --resume)",
                         "wall_s": wall_s})
-        self.recorder.checkpoint(self, summary)
+        self.recorder.checkpoint(self, summary, resume_record=False)
 
     def record(self) -> dict[str, Any]:
         """What ``resume_harvest`` needs to go on: the bed, configuration and seed, the finished

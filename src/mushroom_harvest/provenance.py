@@ -71,12 +71,16 @@ def git_state(path: Path | None = None) -> dict[str, Any] | None:
 
 
 def run_record(cfg: Config | None, options: dict[str, Any] | None = None, wall_s: float | None = None,
-               status: str = "completed", argv: list[str] | None = None) -> dict[str, Any]:
-    """One run's provenance (module docstring)."""
+               status: str = "completed", argv: list[str] | None = None,
+               started: float | None = None) -> dict[str, Any]:
+    """One run's provenance (module docstring); ``started``: its start (``time.time()``; default:
+    ``wall_s`` before now)."""
+    if started is None:
+        started = time.time() - (wall_s or 0.0)
     return {
         "command": list(sys.argv if argv is None else argv),
         "status": status,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),
         "wall_s": None if wall_s is None else round(wall_s, 3),
         "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in (options or {}).items()},
         "config": None if cfg is None else cfg.to_dict(),

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from ..config import Config, ConfigError, load_config
+from ..config import ConfigError, load_config
 from ..scene import load_scene
 from . import DETECTORS, make_detector, select_target
 from .grasp import Grasp
@@ -89,7 +89,7 @@ def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms:
     if workers < 1:
         raise ConfigError(f"--workers = {workers}: must be >= 1")
     recipe = DataRecipe(scenes=scenes, points=points, yaws=yaws, max_mushrooms=max_mushrooms)
-    r = generate(out, recipe, seed=seed, workers=workers, cfg=Config(), progress=click.echo)
+    r = generate(out, recipe, seed=seed, workers=workers, cfg=load_config(None), progress=click.echo)
     click.echo(f"{r['generated']} scenes generated, {r['skipped']} already present, {r['wall_s']:.0f} s")
 
 

@@ -228,8 +228,8 @@ class RealWorld:
         for c in self.world.p.getContactPoints(bodyA=self.gripper.body.uid):
             if c[3] in FINGERS:
                 fingers[FINGERS.index(c[3])] += c[9]
-        # the mount's reaction is the force the hand exerts on the flange; beyond the hand's own
-        # weight, it is what the hand carries or is held back by (a hand at rest: zero)
+        # the mount's reaction is the force the flange exerts on the hand (at rest: the hand's weight,
+        # upwards); less that, it is what the hand carries or is held back by (a hand at rest: zero)
         mount = self.gripper.flange.reaction()[:3]
         external = -mount - np.array([0.0, 0.0, -self._hand_weight_N])
         return Sensed(self.sim.time_s, np.array([s[0] for s in states]), np.array([s[1] for s in states]),
