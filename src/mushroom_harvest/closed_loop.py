@@ -118,6 +118,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
         q_cmd = np.asarray(world.q_target, dtype=float).copy()
         qd_cmd = np.zeros(7)
         prev = model.fk(world.sense().q_rad)
+        prev_tcp = prev.position + TCP_OFFSET_M * z_axis(prev.orientation)
         start = model.fk(q_cmd)
         cmd_pos, cmd_quat = np.asarray(start.position, dtype=float), np.asarray(start.orientation, dtype=float)
         t0 = world.sim.time_s
@@ -159,11 +160,10 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
             sensed = world.sense()
             hand = model.fk(sensed.q_rad)
             real_tcp = hand.position + TCP_OFFSET_M * z_axis(hand.orientation)
-            prev_tcp = prev.position + TCP_OFFSET_M * z_axis(prev.orientation)
             turn = _rotvec(prev.orientation, hand.orientation)
             twist = np.concatenate([(real_tcp - prev_tcp) / dt, turn / dt])
             accel, velocity = (twist[:3] - velocity) / dt, twist[:3]
-            prev = hand
+            prev, prev_tcp = hand, real_tcp
             q = master.follow(hand.position, hand.orientation, twist, grip)
             if q[Q["attached"]] < 0.5 and not narrowed:
                 mppi, narrowed = after_detach(mppi, plan_cfg, seed, action), True

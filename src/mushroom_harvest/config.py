@@ -649,12 +649,9 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
 def settings(texts: Sequence[str]) -> Iterator[None]:
     """Apply ``--set`` overrides to every ``load_config`` inside the block (a command's run)."""
     parsed = [parse_setting(t) for t in texts]
-    merged: dict[str, Any] = {}
-    for section, change in parsed:   # all together: a rule across keys sees every override
-        _merge(merged.setdefault(section, {}), change)
     if parsed:
         try:
-            Config().replace(**merged)     # a bad key or value fails here, in one line
+            Config().replace(**_merged(parsed))     # a bad key or value fails here, in one line
         except ConfigError as exc:
             raise ConfigError(f"--set {' --set '.join(texts)}: {str(exc).removeprefix('config: ')}") from None
     _SETTINGS.extend(parsed)
@@ -672,6 +669,14 @@ def _merge(into: dict[str, Any], change: dict[str, Any]) -> None:
             into[key] = value
 
 
+def _merged(parsed: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
+    """Overrides as one change per section, applied together so that a rule across keys sees them all."""
+    out: dict[str, Any] = {}
+    for section, change in parsed:
+        _merge(out.setdefault(section, {}), change)
+    return out
+
+
 def active_settings() -> list[tuple[str, dict[str, Any]]]:
     """The running command's ``--set`` overrides (empty outside a ``settings`` block)."""
     return list(_SETTINGS)
@@ -681,12 +686,7 @@ def load_config(path: str | Path | None) -> Config:
     """Load a configuration file (``None``: the defaults), then the running command's ``--set``
     overrides (applied together, so that rules across keys see all of them)."""
     cfg = Config() if path is None else Config.from_dict(read_yaml(path), where=str(path))
-    if not _SETTINGS:
-        return cfg
-    merged: dict[str, Any] = {}
-    for section, change in _SETTINGS:
-        _merge(merged.setdefault(section, {}), change)
-    return cfg.replace(**merged)
+    return cfg.replace(**_merged(_SETTINGS)) if _SETTINGS else cfg
 
 
 def save_config(cfg: Config, path: str | Path) -> None:

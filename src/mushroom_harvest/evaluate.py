@@ -31,7 +31,8 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
     ``cfg`` are then the record's, and None is fine). ``rerun``: also a Rerun recording there."""
     from rich.console import Console
 
-    from .pipeline import harvest, resume_harvest, write_atomic
+    from .files import write_atomic
+    from .pipeline import harvest, resume_harvest
     from .report.harvest import report_html
 
     out.mkdir(parents=True, exist_ok=True)

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from .config import Config, ConfigError
+from .files import write_atomic
 from .panda import PARK_Q
 from .scene import Scene, scene_from_dict
 from .task import grasp_opening_m, grip_command_N, grip_point
@@ -233,14 +234,6 @@ def read_resume(out: Path) -> dict[str, Any]:
     if not isinstance(record, dict) or record.get("format") != 1:
         raise ConfigError(f"{path}: not a run record of this version (format {record.get('format')!r})")
     return record
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename: a reader (or a run stopped
-    mid-write) sees the old file or the new one, never half of one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 @dataclass

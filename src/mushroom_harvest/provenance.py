@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import Config
+from .files import write_atomic
 
 RUN_FILE = "run.json"
 PACKAGES = ("mushroom-harvest", "numpy", "scipy", "pybullet", "mujoco", "open3d", "ompl", "torch", "rosbags",
@@ -94,15 +95,11 @@ def run_record(cfg: Config | None, options: dict[str, Any] | None = None, wall_s
 def write_run_json(path: str | Path, record: dict[str, Any]) -> Path:
     """``path`` (a run folder's ``run.json``, atomically); an earlier record there moves under ``previous``."""
     path = Path(path)
-    folder = path.parent
-    folder.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     try:
         old = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         old = None
     if isinstance(old, dict):
         record = {**record, "previous": [*old.pop("previous", []), old]}
-    tmp = folder / f".{path.name}.tmp"
-    tmp.write_text(json.dumps(record, indent=2, default=str))
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, json.dumps(record, indent=2, default=str))

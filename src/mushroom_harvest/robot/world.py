@@ -198,9 +198,9 @@ class RealWorld:
         if log is not None:
             log.sim_s += self.sim.time_s - start
 
-    def _record_forces(self, dt_s: float) -> np.ndarray:
-        """One pass over the hand's contacts: the judge's per-cap totals (peak, time above f_safe),
-        and the two fingertip sensors' readings (anything touching a pad), which it returns."""
+    def _pad_contacts(self) -> tuple[np.ndarray, dict[int, float]]:
+        """One pass over the hand's contacts: the two fingertip sensors' normal forces (anything
+        touching a pad) and, per mushroom id, both pads' total normal force on its cap."""
         fingers = np.zeros(2)
         caps: dict[int, float] = {}
         for c in self.world.p.getContactPoints(bodyA=self.gripper.body.uid):
@@ -210,6 +210,12 @@ class RealWorld:
             mid = self._cap_of.get(c[2])
             if mid is not None and c[4] == CAP_LINK:
                 caps[mid] = caps.get(mid, 0.0) + c[9]
+        return fingers, caps
+
+    def _record_forces(self, dt_s: float) -> np.ndarray:
+        """The judge's per-cap totals of this step (peak, time above f_safe); returns the fingertip
+        sensors' readings."""
+        fingers, caps = self._pad_contacts()
         rec, f_safe = self._record, self.cfg.gripper.f_safe_N
         for mid, f in caps.items():
             if f > rec.peak_grip_N.get(mid, 0.0):
@@ -224,10 +230,7 @@ class RealWorld:
         """The robot's sensors now: joints (q, qd, measured torque), the external force at the
         flange, finger width and the fingertip sensors' normal forces."""
         states = self.world.p.getJointStates(self.arm.body.uid, list(ARM_JOINTS))
-        fingers = np.zeros(2)
-        for c in self.world.p.getContactPoints(bodyA=self.gripper.body.uid):
-            if c[3] in FINGERS:
-                fingers[FINGERS.index(c[3])] += c[9]
+        fingers, _ = self._pad_contacts()
         # the mount's reaction is the force the flange exerts on the hand (at rest: the hand's weight,
         # upwards); less that, it is what the hand carries or is held back by (a hand at rest: zero)
         mount = self.gripper.flange.reaction()[:3]
