@@ -12,7 +12,13 @@ from mushroom_harvest.config import Config
 from mushroom_harvest.hand import tcp_of, top_down
 from mushroom_harvest.motion.pick import blend, interpolate_waypoints, polyline_distance
 from mushroom_harvest.motion.rrt import check_segment, plan_joint_path, seed_ompl
-from mushroom_harvest.motion.trajectory import check_limits, stretch_to_limits, time_joint_path, trapezoid
+from mushroom_harvest.motion.trajectory import (
+    SAMPLE_DT_S,
+    Fractions,
+    check_limits,
+    spline_timing,
+    time_joint_path,
+)
 from mushroom_harvest.panda import LIMITS, PARK_Q
 from mushroom_harvest.planning.waypoints import Waypoint
 from mushroom_harvest.real2sim import hand_yaw, orientation_with_yaw, spec_from_detection
@@ -61,26 +67,49 @@ def test_rrt_connect_goes_around_an_obstacle_the_straight_line_hits() -> None:
             assert not check_segment(model, qa, qb, step_rad=0.01)
 
 
-def test_joint_timing_respects_the_panda_limits_and_the_trapezoid_time() -> None:
-    path = np.stack([PARK_Q, PARK_Q + np.array([1.0, -0.5, 0.3, 0.4, -0.8, 0.2, 1.2]), PARK_Q])
-    t, q, qd = time_joint_path(path, 0.001, 0.5, 0.3)
-    assert np.allclose(q[-1], path[-1]) and np.allclose(qd[-1], 0.0, atol=1e-9)
-    assert (np.abs(qd) <= LIMITS.velocity * 0.5 + 1e-9).all()
-    acc = np.abs(np.diff(qd, axis=0)) / np.diff(t)[:, None]
-    assert (acc <= LIMITS.acceleration * 0.3 * 1.01).all()
-    # each piece lasts the slowest joint's rest-to-rest trapezoid time
-    d = np.abs(path[1] - path[0])
-    expected = max(trapezoid(float(dj), float(v), float(a)) for dj, v, a in
-                   zip(d, LIMITS.velocity * 0.5, LIMITS.acceleration * 0.3, strict=True))
-    assert t[-1] == pytest.approx(2 * expected, rel=1e-3)
-    assert check_limits(t, q, qd) == []
+def test_joint_timing_is_jerk_limited_time_optimal_and_at_rest_at_the_ends() -> None:
+    """Each straight joint-space piece: within the configured fractions of all four limits by finite
+    differences of its 1 kHz samples; straight in joint space; at rest (qd = qdd = 0) at both ends;
+    no faster than a rest-to-rest trapezoid allows (velocity and acceleration alone) and, being
+    time-optimal, no slower than that trapezoid plus one jerk ramp per corner of the profile."""
+    frac = Fractions(0.8, 0.5, 0.5)
+    dq = np.array([1.0, -0.5, 0.3, 0.4, -0.8, 0.2, 1.2])
+    path = np.stack([PARK_Q, PARK_Q + dq, PARK_Q])
+    t, q, qd, qdd = time_joint_path(path, frac)
+    assert np.allclose(np.diff(t), SAMPLE_DT_S)
+    assert np.allclose(q[-1], path[-1]) and np.abs(qd[[0, -1]]).max() < 1e-9 and np.abs(qdd[[0, -1]]).max() < 1e-9
+    assert check_limits(t, q, frac) == []
+    assert check_limits(t, q, Fractions(0.7, 0.5, 0.5)) != []     # it does use the velocity it may
+    half = len(t) // 2
+    s = (q[:half] - PARK_Q) / dq                                     # one scalar along the line
+    assert np.allclose(s, s[:, :1], atol=1e-9)
+    # the slowest joint's trapezoid bounds one piece from below, plus a jerk ramp per corner from above
+    lower = max(trapezoid(float(d), float(v), float(a)) for d, v, a in zip(np.abs(dq), frac.v, frac.a, strict=True))
+    ramps = float(np.max(4 * frac.a / frac.j))
+    assert lower <= t[-1] / 2 <= lower + ramps + 2 * SAMPLE_DT_S
+    assert np.allclose(np.gradient(q, t, axis=0), qd, atol=0.02)   # the velocities are the positions'
 
 
-def test_stretch_brings_a_too_fast_path_within_limits() -> None:
-    t = np.linspace(0.0, 0.1, 11)
-    q = PARK_Q + np.outer(np.sin(np.linspace(0, np.pi, 11)), np.full(7, 0.5))
-    t2, qd2, k = stretch_to_limits(t, q)
-    assert k > 1.0 and check_limits(t2, q, qd2) == []
+def trapezoid(distance: float, v_max: float, a_max: float) -> float:
+    """Rest-to-rest time under a speed and an acceleration limit (no jerk limit)."""
+    if distance >= v_max * v_max / a_max:
+        return distance / v_max + v_max / a_max
+    return 2.0 * np.sqrt(distance / a_max)
+
+
+def test_the_uproot_keeps_its_timing_unless_the_arm_cannot_follow() -> None:
+    """A slow path keeps its times (stretch 1); one too fast for the arm is stretched until every limit
+    holds, and no further than the worst limit asks (velocity k, acceleration k^2, jerk k^3)."""
+    t = np.linspace(0.0, 1.0, 101)
+    slow = PARK_Q + np.outer(0.5 * (1 - np.cos(np.pi * t)), np.full(7, 0.2))
+    ts, qs, _, _, k = spline_timing(t, slow, Fractions())
+    assert k == pytest.approx(1.0, abs=2e-3) and check_limits(ts, qs) == []
+    tf = np.linspace(0.0, 0.1, 11)
+    fast = PARK_Q + np.outer(0.5 * (1 - np.cos(np.pi * tf / 0.1)), np.full(7, 0.5))
+    ts, qs, qds, _, k = spline_timing(tf, fast, Fractions())
+    assert k > 1.5 and check_limits(ts, qs) == []
+    assert np.allclose(qs[[0, -1]], fast[[0, -1]]) and np.abs(qds[[0, -1]]).max() < 1e-9
+    assert check_limits(ts * 0.97, qs) != []                        # as slow as needed, no slower
 
 
 def test_blend_bounds_acceleration_and_stays_close_to_the_corners() -> None:
@@ -136,9 +165,32 @@ def test_arm_tracks_a_timed_trajectory_with_the_hand_on_its_flange() -> None:
         goal_tcp = scene.mushrooms[0].apex + np.array([0.0, 0.0, 0.08])
         q_goal = model.ik(goal_tcp, top_down(goal_tcp).orientation, PARK_Q, restarts=4)
         path = plan_joint_path(model, world.arm.q(), q_goal, 3.0)
-        t, q, qd = time_joint_path(path, 0.01, 0.5, 0.3)
+        t, q, qd, _ = time_joint_path(path, Fractions(0.5, 0.3, 0.3))
         world.run(t, q, qd, None)
         world.settle(0.2)
         assert np.linalg.norm(world.gripper.tcp() - goal_tcp) < 1e-3
         with world.judging():
             assert world.attached(0)
+
+
+def test_the_arm_scans_from_the_drop_off_and_parks_only_where_it_hides_the_bed() -> None:
+    """By its own model: at the drop-off beside the bed and parked over its base, the arm is in no scan
+    view's way; with the hand over the bed it is in every one; a ball between a camera and the tray
+    hides the tray from that camera only."""
+    from mushroom_harvest.perception.scan import arc_poses, hides_bed
+    from mushroom_harvest.pipeline import ARM_RADIUS_M
+
+    bed = Bed()
+    poses = arc_poses(CFG.perception.scan, bed)
+    h = CFG.harvest
+    with _model() as model:
+        drop = np.array([h.drop_x_m, h.drop_y_m, h.drop_z_m])
+        q_drop = model.ik(drop, top_down(drop).orientation, PARK_Q, restarts=4)
+        over = np.array([0.0, 0.0, 0.1])
+        q_over = model.ik(over, top_down(over).orientation, PARK_Q, restarts=4)
+        assert hides_bed(model.body_points(q_drop), ARM_RADIUS_M, poses, bed) == []
+        assert hides_bed(model.body_points(PARK_Q), ARM_RADIUS_M, poses, bed) == []
+        assert hides_bed(model.body_points(q_over), ARM_RADIUS_M, poses, bed) == list(range(len(poses)))
+    camera = poses[0][:3, 3]
+    between = 0.5 * camera + 0.5 * np.array([0.0, 0.0, 0.0])
+    assert hides_bed(between[None], 0.01, poses, bed) == [0]

@@ -91,7 +91,6 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
     world's execution log; ``holds``: the loop's test of a sensor reading for a held cap;
     ``executed``: each control period's joint motion is appended to it as a ``Segment`` (what a
     resume replays); ``warm_start``: MPPI's first mean plan (the open-loop plan's first actions)."""
-    from .motion.trajectory import Segment
     from .planning.mppi import MPPI, MppiSettings
     from .planning.planner import after_detach, make_master
     from .sim.arm import UnreachableError
@@ -116,7 +115,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
         hand_kg = cfg.gripper.hand_mass_kg + 2 * cfg.gripper.finger_mass_kg
         velocity = np.zeros(3)
         q_cmd = np.asarray(world.q_target, dtype=float).copy()
-        qd_cmd = np.zeros(7)
+        follower = JointFollower(q_cmd, dt)
         prev = model.fk(world.sense().q_rad)
         prev_tcp = prev.position + TCP_OFFSET_M * z_axis(prev.orientation)
         start = model.fk(q_cmd)
@@ -143,20 +142,16 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
             except UnreachableError as exc:
                 rec.stop = f"the arm cannot follow the plan: {exc}"
                 break
-            # the arm goes as far as its joint velocity and acceleration limits allow (the open loop
-            # stretches the plan in time for the same reason); the master then follows it there
-            want = (q_next - q_cmd) / dt
-            qd_next = np.clip(qd_cmd + np.clip(want - qd_cmd, -LIMITS.acceleration * dt, LIMITS.acceleration * dt),
-                              -LIMITS.velocity, LIMITS.velocity)
-            if np.abs(qd_next - want).max() > 1e-9:
-                rec.slowed += 1
-            q_next = q_cmd + qd_next * dt
+            # the arm goes there as fast as its joint velocity, acceleration and jerk limits allow,
+            # sampled at 1 kHz (the open loop stretches the plan in time for the same reason); the
+            # master then follows the real hand
             grip = float(grip_command_N(action[6], plan_cfg))
-            seg = Segment("uproot", np.array([0.0, dt]), np.stack([q_cmd, q_next]), np.stack([qd_cmd, qd_next]),
-                          grip_N=np.array([grip, grip]))
+            seg, reached = follower.toward(q_next, grip)
+            rec.slowed += not reached
+            q_next = seg.q[-1]
             world.run(seg.t, seg.q, seg.qd, seg.grip_N, log, frame)
             executed.append(seg)
-            q_cmd, qd_cmd = q_next, qd_next
+            q_cmd = q_next
             sensed = world.sense()
             hand = model.fk(sensed.q_rad)
             real_tcp = hand.position + TCP_OFFSET_M * z_axis(hand.orientation)
@@ -215,7 +210,12 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
                 break
         else:
             rec.stop = "time limit"
-        hand = model.fk(q_cmd)   # where the last command puts the hand: the carry starts there
+        # brought to rest within the limits where the last command left it: the carry starts there
+        stop = follower.stop(grip)
+        world.run(stop.t, stop.q, stop.qd, stop.grip_N, log, frame)
+        executed.append(stop)
+        q_cmd = stop.q[-1]
+        hand = model.fk(q_cmd)
         rec.q_end, rec.quat_end = q_cmd.copy(), np.asarray(hand.orientation, dtype=float)
         rec.tcp_end = hand.position + TCP_OFFSET_M * z_axis(hand.orientation)
         rec.grip_end_N = grip
@@ -223,6 +223,69 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
         return rec
     finally:
         master.close()
+
+
+class JointFollower:
+    """The closed loop's joint command: each control period, Ruckig's online step from the arm's
+    commanded state (position, velocity, acceleration) to the velocity that would cover the step to
+    the IK of the plan's next pose in one period, within the Panda's velocity, acceleration and
+    jerk limits; 1 kHz samples, so that the executed motion is as smooth as the open loop's
+    (``motion.trajectory``)."""
+
+    def __init__(self, q_rad: np.ndarray, control_dt_s: float) -> None:
+        from ruckig import InputParameter, OutputParameter, Ruckig
+
+        from .motion.trajectory import SAMPLE_DT_S
+
+        self.dt, self.sample_dt = control_dt_s, SAMPLE_DT_S
+        self.steps = max(1, round(control_dt_s / SAMPLE_DT_S))
+        self.otg, self.inp, self.out = Ruckig(7, SAMPLE_DT_S), InputParameter(7), OutputParameter(7)
+        self.inp.max_velocity, self.inp.max_acceleration = LIMITS.velocity.tolist(), LIMITS.acceleration.tolist()
+        self.inp.max_jerk = LIMITS.jerk.tolist()
+        self.inp.current_position = np.asarray(q_rad, dtype=float).tolist()
+        self.inp.current_velocity = self.inp.current_acceleration = [0.0] * 7
+
+    def _run(self, steps: int | None, grip_N: float, name: str = "uproot") -> Any:
+        from ruckig import Result
+
+        from .motion.trajectory import Segment
+
+        rows = [np.concatenate([self.inp.current_position, self.inp.current_velocity,
+                                self.inp.current_acceleration])]
+        k = 0
+        while steps is None or k < steps:
+            result = self.otg.update(self.inp, self.out)
+            if result not in (Result.Working, Result.Finished):
+                raise RuntimeError(f"Ruckig could not step the closed loop's command ({result})")
+            rows.append(np.concatenate([self.out.new_position, self.out.new_velocity, self.out.new_acceleration]))
+            self.out.pass_to_input(self.inp)
+            k += 1
+            if steps is None and result == Result.Finished:
+                break
+        x = np.array(rows)
+        t = np.arange(len(x)) * self.sample_dt
+        return Segment(name, t, x[:, :7], x[:, 7:14], grip_N=np.full(len(t), grip_N), qdd=x[:, 14:])
+
+    def toward(self, q_target: np.ndarray, grip_N: float) -> tuple[Any, bool]:
+        """One control period towards ``q_target``; and whether the arm got there."""
+        from ruckig import ControlInterface
+
+        q0 = np.asarray(self.inp.current_position)
+        want = np.clip((np.asarray(q_target) - q0) / self.dt, -LIMITS.velocity, LIMITS.velocity)
+        # the velocity interface: no overshoot to catch a position; what this period falls short
+        # by, the next period's velocity makes up
+        self.inp.control_interface = ControlInterface.Velocity
+        self.inp.target_velocity, self.inp.target_acceleration = want.tolist(), [0.0] * 7
+        seg = self._run(self.steps, grip_N)
+        return seg, bool(np.abs(seg.q[-1] - q_target).max() < 1e-4)
+
+    def stop(self, grip_N: float) -> Any:
+        """Brake to rest (velocity and acceleration zero) as fast as the limits allow."""
+        from ruckig import ControlInterface
+
+        self.inp.control_interface = ControlInterface.Velocity
+        self.inp.target_velocity, self.inp.target_acceleration = [0.0] * 7, [0.0] * 7
+        return self._run(None, grip_N)
 
 
 def _held_plan(plan: np.ndarray, horizon: int) -> np.ndarray:

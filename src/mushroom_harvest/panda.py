@@ -2,7 +2,8 @@
 trajectory timing use them; the PyBullet arm is ``sim/panda.py``).
 
 Joint position limits from the URDF, velocity 2.175 / 2.61 rad/s, acceleration
-15 / 7.5 / 10 / 12.5 / 15 / 20 / 20 rad/s^2, torque 87 / 12 N m.
+15 / 7.5 / 10 / 12.5 / 15 / 20 / 20 rad/s^2, jerk 7500 rad/s^3, torque 87 / 12 N m (Franka's
+"Robot and interface specifications"; libfranka rejects commands that break them).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ class PandaLimits:
     upper: np.ndarray = np.array([2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671])
     velocity: np.ndarray = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
     acceleration: np.ndarray = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+    jerk: np.ndarray = np.full(7, 7500.0)
     torque: np.ndarray = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 
     def within(self, q: np.ndarray, tol: float = 1e-6) -> bool:
