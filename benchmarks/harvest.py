@@ -14,7 +14,9 @@ depend on the seed alone, so two runs with the same seed and another engine are 
 ``--world-spread F``: the real world draws its true E, S_y and cap friction from F times the spread
 the planner assumes (``harvest.world_*_spread``; F = 2: E and S_y +-40 %, friction +-0.1), so truths
 fall outside what the planner plans for. ``--outside N``: also N runs (seeds) of ``OUTSIDE_BED``, a
-bed of four whose true values the bed file fixes outside the assumed spread.
+bed of four whose true values the bed file fixes outside the assumed spread. Every pick's
+``trajectory.json`` is checked against the Panda's four limits (``trajectories`` in the result);
+``cycle_per_mushroom_s`` splits the time per harvested mushroom (arm motion by segment).
 """
 
 from __future__ import annotations
@@ -52,6 +54,23 @@ def outside_bed(cfg: Config) -> Scene:
         key, value = next(iter(change.items()))
         specs.append(replace(spec, material={key: value if key == "cap_lateral_friction" else value * getattr(m, key)}))
     return replace(bed, mushrooms=tuple(specs))
+
+
+def check_trajectories(runs: Path) -> dict[str, object]:
+    """Every pick's trajectory.json of the run, through the robot adapter's own file check (format,
+    1 kHz spacing, at rest at every join, position, velocity, acceleration and jerk limits)."""
+    from mushroom_harvest.robot.franka import check_limits, load_trajectory
+
+    files = sorted(runs.rglob("trajectory.json"))
+    bad = {}
+    for f in files:
+        try:
+            problems = check_limits(load_trajectory(f))
+        except ValueError as exc:
+            problems = [str(exc)]
+        if problems:
+            bad[str(f.relative_to(runs))] = problems[:3]
+    return {"files": len(files), "within_limits": len(files) - len(bad), "failures": bad}
 
 
 def main() -> None:
@@ -113,6 +132,9 @@ def main() -> None:
         result["outside"] = agg
         print(f"outside: {agg['harvested']} of {agg['mushrooms']} harvested, bruised {agg['bruise_rate']:.1%}",
               flush=True)
+    result["trajectories"] = check_trajectories(runs)
+    print(f"trajectories: {result['trajectories']['within_limits']} of {result['trajectories']['files']} within "
+          "the Panda's limits", flush=True)
     result["wall_s"] = time.perf_counter() - t0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2, default=float))

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from mushroom_harvest.config import Config
+from mushroom_harvest.config import Config, ConfigError
 from mushroom_harvest.scene import Scene, generate_bed
 
 CFG = Config()
@@ -46,6 +46,49 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
     assert first["plan"]["reached_goal"]   # the master carried the freed cap to its goal
     assert (tmp_path / "pick_01" / "plan.png").exists() and (tmp_path / "pick_01" / "scan.png").exists()
     json.dumps(s, default=float)
+    # what ran is what a robot stack gets: 1 kHz, at rest at every join, within all four limits
+    assert_runnable(tmp_path / "pick_01" / "trajectory.json", first["robot_s"])
+    cycle = s["cycle_per_mushroom_s"]
+    assert cycle["arm_motion"] == pytest.approx(first["robot_s"], abs=1e-3)
+    assert sum(cycle["arm_motion_split"].values()) == pytest.approx(cycle["arm_motion"], abs=0.01)
+
+
+def assert_runnable(path, robot_s: float | None = None) -> dict:
+    """A pick's trajectory.json loads with the robot adapter's checks (format, 7 joints, 1 kHz spacing,
+    each segment at rest at both ends and starting where the last ended) and is within the Panda's
+    position, velocity, acceleration and jerk limits by finite differences of its samples."""
+    from mushroom_harvest.robot.franka import check_limits, load_trajectory
+
+    traj = load_trajectory(path)
+    assert check_limits(traj) == []
+    doc = json.loads(path.read_text())
+    assert doc["sample_dt_s"] == 0.001 and doc["uproot_waypoints"]
+    names = [seg["name"] for seg in doc["segments"]]
+    assert "uproot" in names and names[-1] == "drop"
+    if robot_s is not None:   # the file holds the whole motion the arm made
+        total = sum(seg["t_s"][-1] + seg["hold_s"] for seg in doc["segments"])
+        assert total == pytest.approx(robot_s, abs=2e-3)
+    return doc
+
+
+@pytest.mark.slow
+def test_export_plans_every_mushroom_of_one_scan_and_runs_nothing(tmp_path) -> None:
+    """--executor export: each detected mushroom planned in turn from where the last pick left the arm,
+    each pick's trajectory.json runnable, and the real bed untouched (nothing was executed)."""
+    from mushroom_harvest.pipeline import harvest
+
+    cfg = CFG.replace(mppi={"samples": 16, "horizon": 10})
+    scene = generate_bed(2, 4, cluster_probability=0.0)
+    result = harvest(scene, cfg, seed=0, out=tmp_path, workers=1, executor="export")
+    s = result.summary()
+    assert [p["status"] for p in s["pick_log"]] == ["exported", "exported"], s["pick_log"]
+    assert s["executor"] == "export" and s["end_reason"] == "every detected mushroom planned and exported"
+    docs = [assert_runnable(tmp_path / f"pick_0{i}" / "trajectory.json") for i in (1, 2)]
+    last = np.asarray(docs[0]["segments"][-1]["q_rad"][-1])
+    assert np.allclose(docs[1]["segments"][0]["q_rad"][0], last, atol=1e-9)   # the second starts there
+    assert not any(m["harvested"] for m in s["mushrooms"])
+    with pytest.raises(ConfigError, match="closed-loop"):   # it re-plans from sensing: nothing to export
+        harvest(scene, cfg.replace(harvest={"uproot_control": "closed-loop"}), executor="export")
 
 
 def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:

@@ -444,17 +444,23 @@ class HarvestConfig:
     arm_base_y_m: float = _field(0.0, "Panda base position, y (m)", -3.0, 3.0)
     arm_base_z_m: float = _field(0.0, "Panda base height (the casing surface is at the bed's casing_height) (m)",
                                  -2.0, 2.0)
-    speed_fraction: float = _field(0.5, "free-space moves: fraction of the Panda's joint velocity limits",
+    speed_fraction: float = _field(0.8, "free-space moves: fraction of the Panda's joint velocity limits",
                                    0.0, 1.0)
-    accel_fraction: float = _field(0.3, "free-space moves: fraction of the Panda's joint acceleration limits",
+    accel_fraction: float = _field(0.5, "free-space moves: fraction of the Panda's joint acceleration limits",
                                    0.0, 1.0)
+    jerk_fraction: float = _field(0.5, "free-space moves: fraction of the Panda's joint jerk limits (7500 rad/s^3)",
+                                  0.0, 1.0)
     approach_height_m: float = _field(0.06, "pre-grasp pose: TCP this far above the grasp (m)", 0.0, 0.5)
-    cartesian_speed_m_s: float = _field(0.05, "TCP speed of the straight descent and lift (m/s)", 0.0, 1.0)
+    cartesian_speed_m_s: float = _field(0.25, "TCP speed of the straight descent and lift (m/s)", 0.0, 1.0)
+    cartesian_accel_m_s2: float = _field(3.0, "TCP acceleration of the straight descent and lift (m/s^2)",
+                                         0.0, 20.0)
     lift_clear_m: float = _field(0.08, "after the plan, lift the TCP to this height above the casing (m)",
                                  0.0, 0.5)
     drop_x_m: float = _field(-0.25, "drop-off point (a bin beside the bed), x (m)", -3.0, 3.0)
     drop_y_m: float = _field(-0.30, "drop-off point, y (m)", -3.0, 3.0)
     drop_z_m: float = _field(0.20, "TCP height at the drop-off (m)", 0.0, 2.0)
+    drop_wait_s: float = _field(0.3, "after opening the hand over the bin, wait this long before the arm moves on "
+                                     "(s): the mushroom must have left the fingers", 0.0, 10.0, lo_open=False)
     carry_grip_N: float = _field(
         2.0, "least squeeze on a freed mushroom while the arm lifts and carries it to the bin (N); the plan's "
              "last grip where higher (the transport shakes it more than the plan's slow lift)", 0.0, 100.0,

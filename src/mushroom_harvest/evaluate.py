@@ -25,7 +25,8 @@ def demo_scene() -> Scene:
 
 
 def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, video: bool, workers: int | None,
-                label: str = "harvest", resume: bool = False, rerun: Path | None = None) -> dict[str, Any]:
+                label: str = "harvest", resume: bool = False, rerun: Path | None = None,
+                executor: str = "sim") -> dict[str, Any]:
     """The loop with a live status line; writes summary.json and report.html into ``out`` after every
     pick, harvest.mp4 at the end. ``resume``: continue the run recorded in ``out`` (``scene`` and
     ``cfg`` are then the record's, and None is fine). ``rerun``: also a Rerun recording there."""
@@ -41,7 +42,7 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
     with console.status(f"[bold]{label}: starting") as status:
         def note(msg: str) -> None:
             status.update(f"[bold]{label}[/bold] ({time.perf_counter() - t0:.0f} s): {msg}")
-            if msg.endswith(("harvested", "not detached", "lost")) or "unreachable" in msg:
+            if msg.endswith(("harvested", "not detached", "lost", "exported")) or "unreachable" in msg:
                 console.log(msg)
 
         if resume:
@@ -49,7 +50,7 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
         else:
             assert scene is not None and cfg is not None
             result = harvest(scene, cfg, seed=seed, out=out, video=video, progress=note, workers=workers,
-                             rerun=rerun)
+                             rerun=rerun, executor=executor)
     summary = json.loads((out / "summary.json").read_text())   # the loop's last record of the run
     video_name = None
     if result.frames:
@@ -123,6 +124,17 @@ def aggregate(per_bed: list[dict[str, Any]]) -> dict[str, Any]:
         for k, v in t["split"].items():
             split[k] = split.get(k, 0.0) + v * h
     hv = max(harvested, 1)
+    cycle: dict[str, Any] = {"arm_motion_split": {}}
+    for b in per_bed:
+        h = max(b["harvested"], 1)
+        for k, v in b.get("cycle_per_mushroom_s", {}).items():
+            if k == "arm_motion_split":
+                for seg, sv in v.items():
+                    cycle[k][seg] = cycle[k].get(seg, 0.0) + sv * h / hv
+            elif isinstance(v, (int, float)):
+                cycle[k] = cycle.get(k, 0.0) + v * h / hv
+            else:
+                cycle[k] = v
     return {
         "mushrooms": n, "harvested": harvested,
         "success_rate": sum(m["harvested"] and not m["bruised"] for m in ms) / n if n else 0.0,
@@ -132,6 +144,7 @@ def aggregate(per_bed: list[dict[str, Any]]) -> dict[str, Any]:
         "collateral_rate": collateral / neighbours if neighbours else 0.0,
         "time_per_mushroom_s": {"computation": compute / hv, "robot_motion": robot / hv,
                                 "total": (compute + robot) / hv, "split": {k: v / hv for k, v in split.items()}},
+        "cycle_per_mushroom_s": cycle,
         "wall_s": sum(b["wall_s"] for b in per_bed),
         "per_bed": [{k: b[k] for k in ("bed", "success_rate", "harvested", "collateral_detached", "wall_s")}
                     | {"mushrooms": len(b["mushrooms"])} for b in per_bed],

@@ -29,6 +29,12 @@ def configured(config_path: str | None, samples: int | None, detector: str | Non
 
 def echo_summary(summary: dict[str, Any], out: str) -> None:
     t = summary["time_per_mushroom_s"]
+    if summary.get("executor") == "export":
+        n = sum(p["status"] == "exported" for p in summary["pick_log"])
+        click.echo(f"planned and exported {n} picks of {len(summary['mushrooms'])} mushrooms "
+                   f"({summary['cycle_per_mushroom_s']['arm_motion']:.2f} s of arm motion each); nothing was "
+                   f"executed: {out}/pick_NN/trajectory.json")
+        return
     click.echo(f"harvested {summary['harvested']}/{len(summary['mushrooms'])} in {summary['picks']} picks; "
                f"success rate {summary['success_rate']:.0%}, bruise rate {summary['bruise_rate']:.0%}, "
                f"collateral {summary['collateral_detached']}; {t['total']:.1f} s per mushroom "
@@ -76,11 +82,15 @@ def note_stop_hint(out: str, resumable: bool) -> None:
               help="continue the interrupted run in this folder (its bed, configuration and seed)")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
               help="also write a Rerun recording of the run (FILE.rrd)")
+@click.option("--executor", type=click.Choice(["sim", "export"]), default="sim", show_default=True,
+              help="sim: run the picks in the simulated cell; export: plan every mushroom of one scan in turn and "
+                   "write OUT/pick_NN/trajectory.json without running them, for a robot stack (docs/franka.md)")
 def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | None, detector: str | None,
                 workers: int | None, config_path: str | None, engine: str | None, out: str | None,
-                resume_dir: str | None, rerun_path: str | None) -> None:
+                resume_dir: str | None, rerun_path: str | None, executor: str) -> None:
     """Harvest a bed: scan, detect, grasp, plan, move, execute, drop, rescan until none is left.
 
+    Every pick leaves OUT/pick_NN/trajectory.json (1 kHz joint samples within the Panda's limits).
     The summary, the report and a resume record are written after every pick: a run stopped with
     Ctrl-C or SIGTERM keeps what it did, and --resume DIR continues it."""
     if resume_dir is not None:
@@ -105,8 +115,9 @@ def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | N
         raise ConfigError("harvest needs --scene and --out (or --resume DIR)")
     cfg = configured(config_path, samples, detector, engine)
     scene = load_scene(scene_path)
-    note_stop_hint(out, True)
-    summary = run_harvest(scene, cfg, Path(out), seed, video, workers, rerun=_rrd(rerun_path))
+    note_stop_hint(out, executor == "sim")
+    summary = run_harvest(scene, cfg, Path(out), seed, video and executor == "sim", workers, rerun=_rrd(rerun_path),
+                          executor=executor)
     echo_summary(summary, out)
 
 

@@ -66,6 +66,10 @@ VERDICTS = ("rooted", "freed and held", "freed and dropped")
 #: What the judge's outcome means in the robot's terms (to score the robot's own verdicts).
 VERDICT_OF_STATUS = {"harvested": "freed and held", "lost": "freed and dropped", "not detached": "rooted"}
 RESUME_FILE = "resume.json"
+EXECUTORS = ("sim", "export")
+#: Published whole cycles per mushroom (arm motion and everything else), to put ours beside.
+REFERENCE_CYCLE_S = (("Reed et al., Silsoe harvester (2001)", 6.5), ("commercial picker (about)", 1.8))
+ARM_RADIUS_M = 0.08      # the arm's links and hand as balls this big, for what they hide from the camera
 VIDEO_PERIOD_S = 0.1
 RERUN_PERIOD_S = 0.02    # the real world's bodies on a Rerun recording this often (simulated s)
 #: The video's camera: (look-at point (m), distance (m), yaw, pitch (deg)); the bed, the Panda beside it
@@ -130,6 +134,7 @@ class HarvestResult:
     wall_s: float
     end_reason: str
     frames: list[np.ndarray] = field(default_factory=list)
+    executor: str = "sim"
 
     def summary(self) -> dict[str, Any]:
         n = len(self.mushrooms)
@@ -139,9 +144,15 @@ class HarvestResult:
         for p in self.picks:
             for k, v in p.times_s.items():
                 split[k] = split.get(k, 0.0) + v
-        per = {k: round(v / max(harvested, 1), 3) for k, v in split.items()}
+        # per mushroom harvested (an export run: per mushroom planned and written)
+        done = harvested or sum(p.status == "exported" for p in self.picks)
+        per = {k: round(v / max(done, 1), 3) for k, v in split.items()}
         robot = sum(p.robot_s for p in self.picks)
         compute = sum(v for k, v in split.items() if k != "execute_wall")
+        arm: dict[str, float] = {}
+        for p in self.picks:
+            for k, v in p.segments_s.items():
+                arm[k] = arm.get(k, 0.0) + v
         judged = [p for p in self.picks if p.verdict and p.status in VERDICT_OF_STATUS]
         return {
             "mushrooms": self.mushrooms,
@@ -153,12 +164,20 @@ class HarvestResult:
             "harvested": harvested,
             "wall_s": self.wall_s,
             "end_reason": self.end_reason,
+            "executor": self.executor,
             "time_per_mushroom_s": {
                 "computation": round(compute / max(harvested, 1), 3),
                 "robot_motion": round(robot / max(harvested, 1), 3),
                 "total": round((compute + robot) / max(harvested, 1), 3),
                 "split": per,
             },
+            "cycle_per_mushroom_s": {   # where the time of one mushroom goes (computing: wall s here)
+                "scan": per.get("scan", 0.0), "perception": per.get("perception", 0.0),
+                "grasp": per.get("grasp", 0.0),
+                "plan": round(sum(per.get(k, 0.0) for k in ("plan", "motion", "closed_loop")), 3),
+                "arm_motion": round(robot / max(done, 1), 3),
+                "arm_motion_split": {k: round(v / max(done, 1), 3) for k, v in arm.items()},
+                "reference_whole_cycle_s": dict(REFERENCE_CYCLE_S)},
             "sensing": {   # the robot's own verdicts against the judge's
                 "verdicts": {v: sum(p.verdict == v for p in self.picks) for v in VERDICTS},
                 "judged": len(judged),
@@ -176,23 +195,28 @@ def _same_place(a: np.ndarray, b: np.ndarray) -> bool:
 
 def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, video: bool = False,
             progress: Progress | None = None, workers: int | None = None, resume: bool = False,
-            rerun: Path | None = None) -> HarvestResult:
+            rerun: Path | None = None, executor: str = "sim") -> HarvestResult:
     """Run Algorithm 1 on ``scene`` (its materials perturbed to the true ones) until done.
 
     With ``out``, the summary, the report and the resume record are written after every pick, so an
     interrupted run (KeyboardInterrupt, which the command line also raises on SIGTERM) leaves all
     that its finished picks did; ``resume`` continues the run recorded in ``out`` (``resume_harvest``).
-    ``rerun``: a Rerun recording (.rrd) of the run (``RunRecorder``)."""
+    ``rerun``: a Rerun recording (.rrd) of the run (``RunRecorder``). ``executor``: ``sim`` runs the
+    picks in the simulated cell; ``export`` plans every detected mushroom of one scan in turn and
+    writes each pick's ``trajectory.json`` without running it (``robot/executor.py``)."""
     wall0 = time.perf_counter()
     end_reason = "attempt limit reached"
-    with HarvestLoop(scene, cfg, seed, RunRecorder(out, rerun), progress, workers, video) as loop:
+    with HarvestLoop(scene, cfg, seed, RunRecorder(out, rerun), progress, workers, video, executor) as loop:
+        if resume and loop.export:
+            raise ConfigError("an export run has nothing to resume: run it again")
         if resume:
             wall0 -= loop.replay()
         try:
             while len(loop.picks) < cfg.harvest.max_picks:
                 scan, keep, t_scan = loop.perceive()                      # lines 2-4: scan, fuse, estimate
                 if not keep:
-                    end_reason = "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
+                    end_reason = "every detected mushroom planned and exported" if loop.export else \
+                        "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
                     break
                 pick = loop.start_pick(scan, keep, t_scan)
                 choice = loop.choose(pick, scan, keep)                    # lines 5-6: grasps, target
@@ -324,15 +348,28 @@ class RunRecorder:
         arrays: dict[str, np.ndarray] = {}
         meta = []
         for i, seg in enumerate(segments):
-            arrays[f"t_{i}"], arrays[f"q_{i}"], arrays[f"qd_{i}"] = seg.t, seg.q, seg.qd
+            arrays[f"t_{i}"], arrays[f"q_{i}"], arrays[f"qd_{i}"], arrays[f"qdd_{i}"] = seg.t, seg.q, seg.qd, seg.qdd
             if seg.grip_N is not None:
                 arrays[f"grip_{i}"] = np.asarray(seg.grip_N)
             meta.append({"name": seg.name, "open_to_m": seg.open_to_m, "hold_s": seg.hold_s})
         arrays["meta"] = np.array(json.dumps(meta))
         tmp = folder / ".executed.tmp.npz"
-        np.savez(tmp, **arrays)
+        np.savez_compressed(tmp, **arrays)
         os.replace(tmp, folder / "executed.npz")
         pick.files["executed"] = f"{folder.name}/executed.npz"
+
+    def trajectory(self, pick: Pick, segments: list[Any], waypoints: list[Any], cfg: Config) -> None:
+        """The pick's segments as a robot stack runs them (``pick_NN/trajectory.json``, format in
+        ``motion/export.py``)."""
+        if self.out is None:
+            return
+        from .motion.export import trajectory_document
+
+        folder = self._folder(pick)
+        folder.mkdir(parents=True, exist_ok=True)
+        doc = trajectory_document(segments, waypoints, cfg.gripper.max_opening_m, cfg.gripper.f_safe_N)
+        write_atomic(folder / "trajectory.json", json.dumps(doc, separators=(",", ":")))
+        pick.files["trajectory"] = f"{folder.name}/trajectory.json"
 
     def load_executed(self, pick: Pick) -> list[Any]:
         from .motion.trajectory import Segment
@@ -342,8 +379,8 @@ class RunRecorder:
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))
             return [Segment(m["name"], data[f"t_{i}"], data[f"q_{i}"], data[f"qd_{i}"],
-                            grip_N=data.get(f"grip_{i}", None),
-                            open_to_m=m["open_to_m"], hold_s=m["hold_s"]) for i, m in enumerate(meta)]
+                            grip_N=data.get(f"grip_{i}", None), open_to_m=m["open_to_m"], hold_s=m["hold_s"],
+                            qdd=data.get(f"qdd_{i}", None)) for i, m in enumerate(meta)]
 
     def _folder(self, pick: Pick) -> Path:
         assert self.out is not None
@@ -390,9 +427,10 @@ class HarvestLoop:
     real world, the camera, the grasp detector, the record of attempts by place, the picks."""
 
     def __init__(self, scene: Scene, cfg: Config, seed: int, recorder: RunRecorder, progress: Progress | None,
-                 workers: int | None, video: bool) -> None:
+                 workers: int | None, video: bool, executor: str = "sim") -> None:
         from .grasping import make_detector
         from .motion.rrt import seed_ompl
+        from .robot.executor import PlanOnly
         from .robot.world import RealWorld, perturb_materials
 
         self.scene, self.cfg, self.seed, self.recorder, self.video = scene, cfg, seed, recorder, video
@@ -408,7 +446,21 @@ class HarvestLoop:
         self.pending: list[tuple[int, np.ndarray]] = []  # (pick index, detected apex): verdict left to the rescan
         self.frames: list[np.ndarray] = []
         self.workers = cfg.mppi.workers if workers is None else workers
+        if executor not in EXECUTORS:
+            raise ConfigError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
+        if executor == "export" and cfg.harvest.uproot_control == "closed-loop":
+            raise ConfigError("harvest.uproot_control = closed-loop re-plans from the robot's sensing while it moves: "
+                              "it cannot be exported (use open-loop with --executor export)")
         self.world = RealWorld(self.truth, cfg)
+        self.export = executor == "export"
+        # the robot the picks run on: the simulated cell, or nothing (the files are the product)
+        self.robot: Any = PlanOnly(self.world.sense().q_rad, cfg.gripper.max_opening_m) if self.export \
+            else self.world
+        self.first_scan: Any = None       # export: the bed does not change, one scan serves every pick
+        self.obstacles: tuple = ()        # the last master's mushrooms (the park's collision model)
+        self.moved: list[Any] = []        # segments run before the current pick's scan (a park)
+        self.ran: list[Any] = []          # the current pick's segments as run, the park included
+        self.current: Pick | None = None
         self._last_frame = -1.0
 
     def __enter__(self) -> HarvestLoop:
@@ -443,15 +495,46 @@ class HarvestLoop:
         from .perception.perceive import perceive
 
         k, h = len(self.picks), self.cfg.harvest
-        self.note(f"pick {k + 1}: scanning")
         t0 = time.perf_counter()
-        self.camera.reseed(np.random.SeedSequence([self.seed, 11, k]))
-        scan = perceive(self.camera, self.cell, self.cfg.perception, seed=self.seed * 1000 + k,
-                        views=self.cfg.perception.scan.views)
+        if self.first_scan is not None:
+            scan = self.first_scan
+        else:
+            self.clear_view()
+            self.note(f"pick {k + 1}: scanning")
+            t0 = time.perf_counter()
+            self.camera.reseed(np.random.SeedSequence([self.seed, 11, k]))
+            scan = perceive(self.camera, self.cell, self.cfg.perception, seed=self.seed * 1000 + k,
+                            views=self.cfg.perception.scan.views)
+            if self.export:
+                self.first_scan = scan
         self.settle_verdicts(scan.detections)
         keep = [i for i, d in enumerate(scan.detections)
                 if not any(_same_place(d.apex, place) and n >= h.max_attempts for place, n in self.tried)]
         return scan, keep, time.perf_counter() - t0
+
+    def clear_view(self) -> None:
+        """Park the arm first where, by its own model, it would hide part of the bed from a scan view
+        (the drop-off pose does not, with the default cell: the arm scans from where it dropped)."""
+        from .motion.pick import park_segment
+        from .perception.scan import arc_poses, hides_bed
+        from .robot.executor import ExecutionLog
+        from .sim.arm import ArmModel, UnreachableError
+
+        bed = getattr(self, "perceived", self.cell)
+        q = self.robot.sense().q_rad
+        poses = arc_poses(self.cfg.perception.scan, self.cell, self.cfg.perception.scan.views)
+        with ArmModel(self.cfg, self.world.base, bed, self.obstacles) as model:
+            if not hides_bed(model.body_points(q), ARM_RADIUS_M, poses, self.cell):
+                return
+            try:
+                seg = park_segment(model, q, self.cfg)
+            except UnreachableError as exc:
+                self.note(f"the arm hides the bed but cannot park ({exc}): scanning from here")
+                return
+        self.note("parking out of the camera's view")
+        log = ExecutionLog()
+        self.robot.execute([seg], log, self.frame)
+        self.moved.append(seg)
 
     def settle_verdicts(self, detections: list[Any]) -> None:
         """A pick that came up without its cap: rooted if the scan still sees a mushroom standing at
@@ -467,7 +550,13 @@ class HarvestLoop:
     def start_pick(self, scan: Any, keep: list[int], t_scan: float) -> Pick:
         pick = Pick(index=len(self.picks), detections=len(keep))
         self.picks.append(pick)
-        pick.times_s["scan"] = t_scan
+        self.current, self.ran, self.moved = pick, list(self.moved), []
+        for seg in self.ran:
+            pick.robot_s += seg.duration_s
+            pick.segments_s[seg.name] = round(pick.segments_s.get(seg.name, 0.0) + seg.duration_s, 3)
+        capture = float(scan.times_s.get("render", 0.0)) if t_scan > 0 else 0.0
+        pick.times_s["scan"] = capture                      # the simulated camera's frames
+        pick.times_s["perception"] = max(t_scan - capture, 0.0)   # ICP, fusion, estimation
         self.recorder.scan(pick, scan, [scan.detections[i] for i in keep], self.world.sim.time_s)
         self.perceived = scan.perceived_bed(self.cell)
         return pick
@@ -521,7 +610,7 @@ class HarvestLoop:
         # own axis does not change its collision cylinder)
         with ArmModel(cfg, world.base, bed, master.mushrooms) as model:
             try:
-                yaw = grasp_yaw(model, grip_point(spec), yaw, world.sense().q_rad, grasp_opening_m(spec), spec.id,
+                yaw = grasp_yaw(model, grip_point(spec), yaw, self.robot.sense().q_rad, grasp_opening_m(spec), spec.id,
                                 h.approach_height_m)
             except UnreachableError as exc:
                 pick.status, pick.reason = "unreachable", str(exc)
@@ -552,43 +641,57 @@ class HarvestLoop:
                 opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
                 duration_s=float(plan.log.t_s[-1]))
             try:
-                segments = pick_segments(model, world.sense().q_rad, uproot, target_spec, cfg,
+                segments = pick_segments(model, self.robot.sense().q_rad, uproot, target_spec, cfg,
                                          [s for s in master.mushrooms if s.id != index])
             except UnreachableError as exc:
                 pick.times_s["motion"] = time.perf_counter() - t0
                 pick.status, pick.reason = "unreachable", str(exc)
                 return None
         pick.times_s["motion"] = time.perf_counter() - t0
+        self.obstacles = tuple(s for s in master.mushrooms if s.id != index)
         return Motion(plan, uproot, segments, target_spec, master, plan_cfg)
 
     # -- line 10, and the judge
     def execute(self, pick: Pick, choice: Choice, motion: Motion) -> None:
         """Run the segments in the real world, reading the robot's sensors after the lift and before
         the drop; then judge the pick from its ground truth."""
-        from .robot.world import ExecutionLog
+        from .robot.executor import ExecutionLog
 
         world = self.world
         target = choice.dets[choice.selection.mushroom_index]
+        log = ExecutionLog()
+        self.waypoints = list(motion.plan.waypoints)
+        if self.export:
+            self.note(f"pick {pick.index + 1}: exporting")
+            self.robot.execute(motion.segments, log)
+            self._ran(pick, motion.segments, log)
+            pick.status, pick.reason = "exported", "planned against the perceived bed and written; not executed"
+            self.tried[choice.place] = (self.tried[choice.place][0], self.cfg.harvest.max_attempts)
+            return
         before = self.judge_before()
         self.note(f"pick {pick.index + 1}: executing")
         t0 = time.perf_counter()
-        log = ExecutionLog()
         if self.cfg.harvest.uproot_control == "closed-loop":
             executed, marks = self.closed_loop(pick, motion, log)
         else:
             executed = motion.segments
-            marks = run_segments(world, executed, log, self.frame, pick.sensed)
-        self.recorder.executed(pick, executed)
+            marks = world.execute(executed, log, self.frame, pick.sensed)
         pick.times_s["execute_wall"] = time.perf_counter() - t0
-        for seg in executed:
-            pick.segments_s[seg.name] = round(pick.segments_s.get(seg.name, 0.0) + seg.duration_s, 3)
-        pick.uproot_stretch = next((seg.notes.get("time_stretch", 1.0) for seg in executed
-                                    if seg.name == "uproot"), 1.0)
+        self._ran(pick, executed, log)
         self.sensed_verdict(pick, target.apex)
         self.judge(pick, log, marks, before)
         self.recorder.outcome(pick, log, marks, motion.uproot, self.cfg.gripper.f_safe_N)
         self.recorder.executed_plan(pick, motion.plan, dict(marks)["uproot"])
         self.note(f"pick {pick.index + 1}: {pick.status}")
+
+    def _ran(self, pick: Pick, executed: list[Any], log: Any) -> None:
+        """Book a pick's executed segments: their durations, the arm's time, the uproot's stretch."""
+        self.ran += executed
+        for seg in executed:
+            pick.segments_s[seg.name] = round(pick.segments_s.get(seg.name, 0.0) + seg.duration_s, 3)
+        pick.robot_s += log.sim_s
+        pick.uproot_stretch = next((round(seg.notes.get("time_stretch", 1.0), 4) for seg in executed
+                                    if seg.name == "uproot"), 1.0)
 
     def closed_loop(self, pick: Pick, motion: Motion, log: Any) -> tuple[list[Any], list[tuple[str, float]]]:
         """The pick with a closed-loop uproot (``closed_loop``): approach, descent and close as
@@ -601,7 +704,7 @@ class HarvestLoop:
         world, cfg = self.world, self.cfg
         upto = next(i for i, seg in enumerate(motion.segments) if seg.name == "uproot")
         executed = list(motion.segments[:upto])
-        marks = run_segments(world, executed, log, self.frame, pick.sensed)
+        marks = world.execute(executed, log, self.frame, pick.sensed)
         marks.append(("uproot", world.sim.time_s))
         target = motion.target_spec
         others = [s for s in motion.master.mushrooms if s.id != target.id]
@@ -623,7 +726,7 @@ class HarvestLoop:
                     carry[0].open_to_m = cfg.gripper.max_opening_m
                 except UnreachableError:
                     carry = []
-        marks += run_segments(world, carry, log, self.frame, pick.sensed)
+        marks += world.execute(carry, log, self.frame, pick.sensed)
         return executed + carry, marks
 
     def sensed_verdict(self, pick: Pick, apex: np.ndarray) -> None:
@@ -654,7 +757,6 @@ class HarvestLoop:
                 fail = world.failure(pick.true_id)
                 if fail is not None and attached_before.get(pick.true_id, False):   # not a loose one's old failure
                     pick.real_detach_s = round(fail.time_s - dict(marks)["uproot"], 4)
-            pick.robot_s = log.sim_s
             _judge(world, pick, log, record, attached_before, self.cfg)
             for i in pick.collateral_detached:
                 pick.collateral_during[i] = _segment_at(marks, record.detach_time_s.get(i, 0.0))
@@ -663,6 +765,10 @@ class HarvestLoop:
     # -- the run's records
     def checkpoint(self, wall_s: float) -> None:
         """A pick is finished: its records, and the run's summary, report and resume record, now."""
+        if self.current is not None and self.ran:
+            self.recorder.executed(self.current, self.ran)
+            self.recorder.trajectory(self.current, self.ran, getattr(self, "waypoints", []), self.cfg)
+        self.current, self.ran = None, []
         self.finished = len(self.picks)
         self.recorder.checkpoint(self, self.result("running", wall_s).summary())
 
@@ -694,7 +800,7 @@ class HarvestLoop:
         """Bring a fresh loop to where the recorded run stopped: replay each finished pick's executed
         segments into the real world, restore the record of attempts; raise where the replayed world
         does not match the record. Returns the wall time the recorded run had taken (s)."""
-        from .robot.world import ExecutionLog
+        from .robot.executor import ExecutionLog
 
         assert self.recorder.out is not None
         record = read_resume(self.recorder.out)
@@ -704,7 +810,7 @@ class HarvestLoop:
                 self.note(f"resuming: replaying pick {pick.index + 1}")
                 with self.world.judging():
                     self.world.take_record()
-                run_segments(self.world, self.recorder.load_executed(pick), ExecutionLog(), self.frame, {})
+                self.world.execute(self.recorder.load_executed(pick), ExecutionLog(), self.frame)
         with self.world.judging():
             self.world.take_record()
             apexes = self.world.apexes()
@@ -741,7 +847,8 @@ class HarvestLoop:
                                   "collateral": spec.id in torn})
         ok = sum(1 for m in mushrooms if m["harvested"] and not m["bruised"])
         return HarvestResult(self.scene, self.truth, self.picks, mushrooms, len(torn),
-                             ok / len(mushrooms) if mushrooms else 0.0, wall_s, end_reason, self.frames)
+                             ok / len(mushrooms) if mushrooms else 0.0, wall_s, end_reason, self.frames,
+                             "export" if self.export else "sim")
 
 
 def _segment_at(marks: list[tuple[str, float]], t_s: float) -> str:
@@ -752,26 +859,6 @@ def _segment_at(marks: list[tuple[str, float]], t_s: float) -> str:
 def holds(reading: dict[str, Any]) -> bool:
     """The hand holds a cap: its fingers stopped apart, both fingertip sensors loaded."""
     return reading["width_mm"] * 1e-3 > HELD_WIDTH_M and min(reading["finger_force_N"]) > TOUCH_N
-
-
-def run_segments(world: Any, segments: list[Any], log: Any, frame: Callable[[], None],
-                 sensed: dict[str, Any]) -> list[tuple[str, float]]:
-    """Run a pick's segments in the real world (the same calls for a pick and for its replay);
-    the robot's readings after the lift and just before the drop go into ``sensed``. Returns
-    the segments' start times."""
-    marks: list[tuple[str, float]] = []
-    for seg in segments:
-        if seg.name == "drop":
-            sensed["before_drop"] = world.sense().to_dict()
-        marks.append((seg.name, world.sim.time_s))
-        if seg.open_to_m is not None:
-            world.gripper.open(seg.open_to_m)
-        world.run(seg.t, seg.q, seg.qd, seg.grip_N, log, frame)
-        if seg.hold_s > 0:
-            world.settle(seg.hold_s, log, frame)
-        if seg.name == "lift":
-            sensed["after_lift"] = world.sense().to_dict()
-    return marks
 
 
 def planning_config(cfg: Config, held: int = 0) -> Config:

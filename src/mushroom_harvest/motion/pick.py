@@ -11,8 +11,9 @@ joint segments the real arm can follow.
     lift      straight up to ``lift_clear_m`` above the casing (and clear of every other cap),
               holding the plan's last grip or the plan's initial grip, whichever is larger
     retreat   RRT-Connect to the drop-off pose above the bin, the mushroom in the hand
-    drop      open the hand and wait for the mushroom to fall
-    park      RRT-Connect back out of the camera's view for the next scan
+    drop      open the hand and wait for the mushroom to leave the fingers
+    (park)    RRT-Connect back out of the camera's view, only where the arm at the drop-off would
+              hide the bed from the next scan (``park_segment``, run by the loop before it scans)
 """
 
 from __future__ import annotations
@@ -30,12 +31,10 @@ from ..planning.waypoints import Waypoint
 from ..scene import MushroomSpec
 from ..sim.arm import ArmModel, UnreachableError
 from .rrt import plan_joint_path
-from .trajectory import Segment, check_limits, stretch_to_limits, time_dense_path, time_joint_path
+from .trajectory import Fractions, Segment, check_limits, spline_timing, time_dense_path, time_joint_path
 
 CARTESIAN_STEP_M = 0.001
-CARTESIAN_ACCEL_M_S2 = 0.5
 CLOSE_SETTLE_S = 0.3   # as the planner's master settles after closing (UprootSim.close_on_cap)
-DROP_WAIT_S = 0.6
 
 
 @dataclass(frozen=True)
@@ -125,17 +124,21 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
-    t, q, qd = time_dense_path(path, length, cfg.sim.control_dt_s, h.cartesian_speed_m_s, CARTESIAN_ACCEL_M_S2,
-                               h.speed_fraction, h.accel_fraction)
-    return Segment(what, t, q, qd)
+    t, q, qd, qdd = time_dense_path(path, length, h.cartesian_speed_m_s, h.cartesian_accel_m_s2, fractions(cfg))
+    return Segment(what, t, q, qd, qdd=qdd)
+
+
+def fractions(cfg: Config) -> Fractions:
+    """The fractions of the Panda's limits the free-space and Cartesian moves use."""
+    h = cfg.harvest
+    return Fractions(h.speed_fraction, h.accel_fraction, h.jerk_fraction)
 
 
 def free_move(model: ArmModel, start: np.ndarray, goal: np.ndarray, cfg: Config, name: str,
               opening_m: float | None) -> Segment:
-    h = cfg.harvest
-    path = plan_joint_path(model, start, goal, h.rrt_time_s, opening_m)
-    t, q, qd = time_joint_path(path, cfg.sim.control_dt_s, h.speed_fraction, h.accel_fraction)
-    return Segment(name, t, q, qd, notes={"rrt_waypoints": float(len(path))})
+    path = plan_joint_path(model, start, goal, cfg.harvest.rrt_time_s, opening_m)
+    t, q, qd, qdd = time_joint_path(path, fractions(cfg))
+    return Segment(name, t, q, qd, qdd=qdd, notes={"rrt_waypoints": float(len(path))})
 
 
 YAW_STEP_RAD = np.radians(15.0)
@@ -180,7 +183,7 @@ def grasp_yaw(model: ArmModel, grasp_tcp: np.ndarray, yaw_rad: float, q_seed: np
 
 def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, grip_N: float,
                    target: MushroomSpec, cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
-    """Lift, retreat, drop and park from where an uproot left the arm (``q_end``, TCP ``end_p`` with
+    """Lift, retreat and drop from where an uproot left the arm (``q_end``, TCP ``end_p`` with
     hand orientation ``end_q``), carrying with ``grip_N`` or ``harvest.carry_grip_N``, whichever is
     larger (the plan may relax the grip once the cap hangs still; the transport shakes it more)."""
     h = cfg.harvest
@@ -203,13 +206,19 @@ def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q:
     segments[-1].grip_N = np.full(len(segments[-1].t), hold)
     model.carry(None)
     segments.append(Segment("drop", np.array([0.0, 1e-3]), np.stack([q_drop] * 2), np.zeros((2, 7)),
-                            open_to_m=cfg.gripper.max_opening_m, hold_s=DROP_WAIT_S))
-    segments.append(free_move(model, q_drop, PARK_Q, cfg, "park", cfg.gripper.max_opening_m))
+                            open_to_m=cfg.gripper.max_opening_m, hold_s=h.drop_wait_s))
     for seg in segments:
-        bad = check_limits(seg.t, seg.q, seg.qd)
+        bad = check_limits(seg.t, seg.q)
         if bad:
             raise UnreachableError(f"the {seg.name} segment breaks the Panda's {', '.join(bad)} limits")
     return segments
+
+
+def park_segment(model: ArmModel, q_now: np.ndarray, cfg: Config) -> Segment:
+    """The move to ``PARK_Q`` (out of every scan view) from ``q_now``, hand open."""
+    seg = free_move(model, q_now, PARK_Q, cfg, "park", cfg.gripper.max_opening_m)
+    seg.open_to_m = cfg.gripper.max_opening_m
+    return seg
 
 
 def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: MushroomSpec,
@@ -245,15 +254,17 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
         qs.append(model.ik(p, o, qs[-1]))
     q_up = np.array(qs)
     _no_jumps(q_up, "uproot")
-    t_up, qd_up, stretch = stretch_to_limits(t, q_up)
-    grip = np.interp(t - 0.5 * n_blend * dt, plan.grip_t_s, plan.grip_N)   # the blend lags by n/2 samples
+    # the plan's own timing, stretched only where the arm cannot follow it (full datasheet limits)
+    t_up, q_up, qd_up, qdd_up, stretch = spline_timing(t, q_up, Fractions())
+    # the grip at each sample's plan time; the blend lags by n/2 samples
+    grip = np.interp(t_up / stretch - 0.5 * n_blend * dt, plan.grip_t_s, plan.grip_N)
     corner_mm = float(polyline_distance(pos, np.array([w.position for w in plan.waypoints])).max() * 1e3)
-    segments.append(Segment("uproot", t_up, q_up, qd_up, grip_N=grip,
+    segments.append(Segment("uproot", t_up, q_up, qd_up, grip_N=grip, qdd=qdd_up,
                             notes={"time_stretch": stretch, "blend_s": n_blend * dt, "blend_offset_mm": corner_mm}))
     segments += carry_segments(model, q_up[-1], pos[-1], quat[-1], max(float(grip[-1]), plan.initial_grip_N),
                                target, cfg, others)
     for seg in segments:
-        bad = check_limits(seg.t, seg.q, seg.qd)
+        bad = check_limits(seg.t, seg.q)
         if bad:
             raise UnreachableError(f"the {seg.name} segment breaks the Panda's {', '.join(bad)} limits")
     return segments

@@ -67,6 +67,34 @@ def arc_poses(cfg: ScanConfig, bed: Bed, views: int | None = None) -> list[np.nd
     return poses
 
 
+def hides_bed(points: np.ndarray, radius_m: float, poses: Sequence[np.ndarray], bed: Bed,
+              height_m: float = 0.08) -> list[int]:
+    """The views (indices into ``poses``) in which something at ``points`` (n, 3) (e.g. the arm's link
+    origins, each the centre of a ball of ``radius_m``) stands between the camera and the bed: the
+    ray from the camera through the point meets the casing plane within the tray's footprint
+    (widened by the ball's shadow there), and the point is above the casing and nearer than it.
+    ``height_m`` counts the tallest mushroom in: a ball that low next to the tray hides caps too."""
+    pts = np.asarray(points, dtype=float)
+    half = np.array(bed.size) / 2.0
+    z_bed = bed.casing_height
+    hidden = []
+    for i, pose in enumerate(poses):
+        c = np.asarray(pose)[:3, 3]
+        d = pts - c
+        depth = np.linalg.norm(d, axis=1)
+        below = d[:, 2] < -1e-9                          # the ray goes down, towards the casing
+        s = np.where(below, (z_bed - c[2]) / np.where(below, d[:, 2], -1.0), 0.0)
+        hit = c + s[:, None] * d
+        shadow = radius_m * s                            # the ball's radius, scaled to the plane
+        inside = (np.abs(hit[:, :2]) <= half + shadow[:, None]).all(axis=1)
+        in_front = (s > 1.0) & (pts[:, 2] > z_bed - radius_m) & (depth > 0)
+        low = pts[:, 2] < z_bed + height_m + radius_m
+        near = (np.abs(pts[:, :2]) <= half + radius_m).all(axis=1) & low   # in the bed's own space
+        if (below & inside & in_front).any() or near.any():
+            hidden.append(i)
+    return hidden
+
+
 def rigid(rotvec: Sequence[float], translation: Sequence[float]) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()

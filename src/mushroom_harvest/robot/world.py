@@ -22,7 +22,7 @@ each cap, its peak (a bruise is a peak above f_safe) and the time spent above f_
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,6 +37,7 @@ from ..sim.gripper import FINGERS, Gripper
 from ..sim.mushroom import CAP_LINK
 from ..sim.panda import HAND_LINK, PandaArm
 from ..sim.world import BedSim
+from .executor import ExecutionLog, Sensed
 
 BIN_HALF_M = 0.07
 MIN_CAP_FRICTION = 0.01   # the floor of any drawn or worst-case cap friction
@@ -80,37 +81,6 @@ def perturb_materials(scene: Scene, cfg: Config, seed: int) -> Scene:
     return replace(scene, mushrooms=tuple(out))
 
 
-@dataclass(frozen=True)
-class Sensed:
-    """One reading of the robot's own sensors (world frame, SI units).
-
-    ``flange_force_N`` is the external force on the flange beyond the hand's own weight (what a
-    Franka estimates from its joint torques as ``O_F_ext_hat_K``; the simulation reads the hand's
-    mount directly): a held mushroom pulls it down by its weight, a root that holds by far more."""
-
-    t_s: float
-    q_rad: np.ndarray
-    qd_rad_s: np.ndarray
-    tau_Nm: np.ndarray
-    flange_force_N: np.ndarray
-    width_m: float
-    finger_force_N: np.ndarray
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"t_s": round(self.t_s, 4), "width_mm": round(self.width_m * 1e3, 2),
-                "finger_force_N": [round(float(f), 3) for f in self.finger_force_N],
-                "flange_force_N": [round(float(f), 3) for f in self.flange_force_N]}
-
-
-@dataclass
-class ExecutionLog:
-    """What the robot recorded during some executed segments (its own sensing only)."""
-
-    sim_s: float = 0.0
-    max_tracking_error_rad: float = 0.0
-    grip_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, both fingertip sensors' sum)
-
-
 @dataclass
 class TruthRecord:
     """The judge's record since the last ``take_record``: per mushroom id, the peak total normal
@@ -125,7 +95,8 @@ class TruthRecord:
 
 
 class RealWorld:
-    """The cell: bed (true parameters), Panda with hand, bin; steps, senses and (to the judge) tells the truth."""
+    """The cell: bed (true parameters), Panda with hand, bin; steps, senses and (to the judge) tells
+    the truth. The loop's executor (``robot.executor.Executor``) in simulation."""
 
     def __init__(self, scene: Scene, cfg: Config) -> None:
         self.cfg, self.scene = cfg, scene
@@ -197,6 +168,30 @@ class RealWorld:
                 frame()
         if log is not None:
             log.sim_s += self.sim.time_s - start
+
+    @property
+    def time_s(self) -> float:
+        return self.sim.time_s
+
+    def execute(self, segments: Sequence[Any], log: ExecutionLog, frame: Callable[[], None] | None = None,
+                sensed: dict[str, Any] | None = None) -> list[tuple[str, float]]:
+        """Run a pick's segments (``robot.executor.Executor``; the same calls for a pick and for its
+        replay); the robot's readings after the lift and just before the drop go into ``sensed``.
+        Returns the segments' start times."""
+        sensed = {} if sensed is None else sensed
+        marks: list[tuple[str, float]] = []
+        for seg in segments:
+            if seg.name == "drop":
+                sensed["before_drop"] = self.sense().to_dict()
+            marks.append((seg.name, self.sim.time_s))
+            if seg.open_to_m is not None:
+                self.gripper.open(seg.open_to_m)
+            self.run(seg.t, seg.q, seg.qd, seg.grip_N, log, frame)
+            if seg.hold_s > 0:
+                self.settle(seg.hold_s, log, frame)
+            if seg.name == "lift":
+                sensed["after_lift"] = self.sense().to_dict()
+        return marks
 
     def _pad_contacts(self) -> tuple[np.ndarray, dict[int, float]]:
         """One pass over the hand's contacts: the two fingertip sensors' normal forces (anything

@@ -117,6 +117,19 @@ class ArmModel:
                                        np.array([0.0, 0.0, 0.0, 1.0])))
         return hand
 
+    def body_points(self, q: np.ndarray, per_link: int = 3) -> np.ndarray:
+        """Points along the arm at ``q`` (its link origins and ``per_link`` between each pair, then
+        the hand's and the TCP's), for a coarse check of what the arm hides (``perception.scan.hides_bed``)."""
+        hand = self.set_q(q)
+        states = self.p.getLinkStates(self.arm.uid, list(range(self.p.getNumJoints(self.arm.uid))),
+                                      computeForwardKinematics=1)
+        origins = np.array([self.arm.link_pose(-1).position] + [s[4] for s in states])
+        tcp = hand.position + Rotation.from_quat(hand.orientation).apply([0.0, 0.0, TCP_OFFSET_M])
+        origins = np.vstack([origins, hand.position, tcp])
+        s = np.linspace(0.0, 1.0, per_link + 2)[:-1]
+        inner = origins[:-1, None, :] + s[None, :, None] * (origins[1:] - origins[:-1])[:, None, :]
+        return np.vstack([inner.reshape(-1, 3), origins[-1:]])
+
     def fk(self, q: np.ndarray) -> Pose:
         return self.set_q(q)
 
