@@ -459,6 +459,10 @@ class HarvestConfig:
     drop_x_m: float = _field(-0.25, "drop-off point (a bin beside the bed), x (m)", -3.0, 3.0)
     drop_y_m: float = _field(-0.30, "drop-off point, y (m)", -3.0, 3.0)
     drop_z_m: float = _field(0.20, "TCP height at the drop-off (m)", 0.0, 2.0)
+    scan_from: str = _field("drop-off", "where the arm waits while the bed is scanned: drop-off (where it dropped the "
+                                        "last mushroom; it parks first only where its model says it would hide the "
+                                        "bed from a view) or park (out of view before every scan)",
+                            choices=("drop-off", "park"))
     drop_wait_s: float = _field(0.3, "after opening the hand over the bin, wait this long before the arm moves on "
                                      "(s): the mushroom must have left the fingers", 0.0, 10.0, lo_open=False)
     carry_grip_N: float = _field(

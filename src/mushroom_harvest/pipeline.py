@@ -514,7 +514,8 @@ class HarvestLoop:
 
     def clear_view(self) -> None:
         """Park the arm first where, by its own model, it would hide part of the bed from a scan view
-        (the drop-off pose does not, with the default cell: the arm scans from where it dropped)."""
+        (the drop-off pose does not, with the default cell: the arm scans from where it dropped),
+        or before every scan with ``harvest.scan_from = park``."""
         from .motion.pick import park_segment
         from .perception.scan import arc_poses, hides_bed
         from .robot.executor import ExecutionLog
@@ -524,7 +525,8 @@ class HarvestLoop:
         q = self.robot.sense().q_rad
         poses = arc_poses(self.cfg.perception.scan, self.cell, self.cfg.perception.scan.views)
         with ArmModel(self.cfg, self.world.base, bed, self.obstacles) as model:
-            if not hides_bed(model.body_points(q), ARM_RADIUS_M, poses, self.cell):
+            in_view = hides_bed(model.body_points(q), ARM_RADIUS_M, poses, self.cell)
+            if not in_view and not (self.cfg.harvest.scan_from == "park" and np.abs(q - PARK_Q).max() > 1e-3):
                 return
             try:
                 seg = park_segment(model, q, self.cfg)
