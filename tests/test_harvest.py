@@ -62,7 +62,7 @@ def assert_runnable(path, robot_s: float | None = None) -> dict:
     traj = load_trajectory(path)
     assert check_limits(traj) == []
     doc = json.loads(path.read_text())
-    assert doc["sample_dt_s"] == 0.001 and doc["uproot_waypoints"]
+    assert doc["sample_dt_s"] == 0.001 and doc["uproot_waypoints"] and doc["target"]["cap_diameter_m"] > 0.02
     names = [seg["name"] for seg in doc["segments"]]
     assert "uproot" in names and names[-1] == "drop"
     if robot_s is not None:   # the file holds the whole motion the arm made

@@ -358,7 +358,8 @@ class RunRecorder:
         os.replace(tmp, folder / "executed.npz")
         pick.files["executed"] = f"{folder.name}/executed.npz"
 
-    def trajectory(self, pick: Pick, segments: list[Any], waypoints: list[Any], cfg: Config) -> None:
+    def trajectory(self, pick: Pick, segments: list[Any], waypoints: list[Any], cfg: Config,
+                   target: dict[str, Any] | None = None) -> None:
         """The pick's segments as a robot stack runs them (``pick_NN/trajectory.json``, format in
         ``motion/export.py``)."""
         if self.out is None:
@@ -367,7 +368,7 @@ class RunRecorder:
 
         folder = self._folder(pick)
         folder.mkdir(parents=True, exist_ok=True)
-        doc = trajectory_document(segments, waypoints, cfg.gripper.max_opening_m, cfg.gripper.f_safe_N)
+        doc = trajectory_document(segments, waypoints, cfg.gripper.max_opening_m, cfg.gripper.f_safe_N, target)
         write_atomic(folder / "trajectory.json", json.dumps(doc, separators=(",", ":")))
         pick.files["trajectory"] = f"{folder.name}/trajectory.json"
 
@@ -435,6 +436,7 @@ class HarvestLoop:
 
         self.scene, self.cfg, self.seed, self.recorder, self.video = scene, cfg, seed, recorder, video
         self.cell = scene.bed          # the configured tray: it aims the camera and bounds the fused region
+        self.perceived = scene.bed     # the bed as the last scan saw it (``start_pick``)
         self.note = progress or (lambda _msg: None)
         self.truth = perturb_materials(scene, cfg, seed)
         self.detector = make_detector(cfg.harvest.detector, cfg=cfg)
@@ -461,6 +463,8 @@ class HarvestLoop:
         self.moved: list[Any] = []        # segments run before the current pick's scan (a park)
         self.ran: list[Any] = []          # the current pick's segments as run, the park included
         self.current: Pick | None = None
+        self.waypoints: list[Any] = []
+        self.target_info: dict[str, Any] | None = None
         self._last_frame = -1.0
 
     def __enter__(self) -> HarvestLoop:
@@ -521,7 +525,7 @@ class HarvestLoop:
         from .robot.executor import ExecutionLog
         from .sim.arm import ArmModel, UnreachableError
 
-        bed = getattr(self, "perceived", self.cell)
+        bed = self.perceived
         q = self.robot.sense().q_rad
         poses = arc_poses(self.cfg.perception.scan, self.cell, self.cfg.perception.scan.views)
         with ArmModel(self.cfg, self.world.base, bed, self.obstacles) as model:
@@ -553,6 +557,7 @@ class HarvestLoop:
         pick = Pick(index=len(self.picks), detections=len(keep))
         self.picks.append(pick)
         self.current, self.ran, self.moved = pick, list(self.moved), []
+        self.waypoints, self.target_info = [], None     # the uproot's, once it is executed
         for seg in self.ran:
             pick.robot_s += seg.duration_s
             pick.segments_s[seg.name] = round(pick.segments_s.get(seg.name, 0.0) + seg.duration_s, 3)
@@ -656,13 +661,18 @@ class HarvestLoop:
     # -- line 10, and the judge
     def execute(self, pick: Pick, choice: Choice, motion: Motion) -> None:
         """Run the segments in the real world, reading the robot's sensors after the lift and before
-        the drop; then judge the pick from its ground truth."""
+        the drop; then judge the pick from its ground truth. An export run hands them to ``PlanOnly``
+        (nothing moves, nothing is judged) and counts the place as done."""
         from .robot.executor import ExecutionLog
 
         world = self.world
         target = choice.dets[choice.selection.mushroom_index]
         log = ExecutionLog()
         self.waypoints = list(motion.plan.waypoints)
+        spec = motion.target_spec
+        self.target_info = {"apex_m": [round(float(v), 6) for v in spec.apex],
+                            "cap_diameter_m": round(spec.cap_diameter, 6),
+                            "opening_m": round(motion.uproot.opening_m, 6)}
         if self.export:
             self.note(f"pick {pick.index + 1}: exporting")
             self.robot.execute(motion.segments, log)
@@ -769,7 +779,7 @@ class HarvestLoop:
         """A pick is finished: its records, and the run's summary, report and resume record, now."""
         if self.current is not None and self.ran:
             self.recorder.executed(self.current, self.ran)
-            self.recorder.trajectory(self.current, self.ran, getattr(self, "waypoints", []), self.cfg)
+            self.recorder.trajectory(self.current, self.ran, self.waypoints, self.cfg, self.target_info)
         self.current, self.ran = None, []
         self.finished = len(self.picks)
         self.recorder.checkpoint(self, self.result("running", wall_s).summary())

@@ -10,7 +10,8 @@ Format 1 (every number SI: rad, rad/s, rad/s^2, N, m, s)::
      "gripper": {"max_opening_m", "f_safe_N"},
      "segments": [{"name", "t_s": [n], "q_rad": [n][7], "qd_rad_s": [n][7], "qdd_rad_s2": [n][7],
                    "grip_N": [n] or null, "open_to_m": float or null, "hold_s": float}, ...],
-     "uproot_waypoints": [{"t_s", "position_m": [3], "orientation_xyzw": [4]}, ...]}
+     "uproot_waypoints": [{"t_s", "position_m": [3], "orientation_xyzw": [4]}, ...],
+     "target": {"apex_m": [3], "cap_diameter_m", "opening_m"}}   # the mushroom as perceived
 
 Segments run one after another; each one's ``t_s`` starts at 0 and steps by ``sample_dt_s``; each
 starts and ends at rest and the next starts where it ended. ``open_to_m``: open the hand to this
@@ -18,6 +19,8 @@ width at the segment's start; ``grip_N``: the total squeeze (both fingers) at ea
 the hand stays as it is; ``hold_s``: wait this long at the end holding position. The uproot's
 Cartesian waypoints (TCP position, hand orientation, at the plan's times from the uproot's start)
 are there for a stack that re-times the uproot itself; its joint samples already follow them.
+``target``: the perceived mushroom the pick is for (its cap's width is where the fingers meet it,
+for a hand that can only be told a width) and the hand's opening before it closes.
 
 Positions are written to 1e-10 rad: finite differences of the samples at 1 kHz (the limit check a
 robot stack runs) then read the jerk to within ~1 rad/s^3 of the motion's own (7500 allowed).
@@ -59,7 +62,7 @@ def merge_periods(segments: Sequence[Segment]) -> list[Segment]:
 
 
 def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoint], max_opening_m: float,
-                        f_safe_N: float) -> dict[str, Any]:
+                        f_safe_N: float, target: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ``trajectory.json`` document of a pick (module docstring)."""
     segs = []
     for seg in merge_periods(segments):
@@ -75,7 +78,8 @@ def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoin
             "gripper": {"max_opening_m": max_opening_m, "f_safe_N": f_safe_N},
             "segments": segs,
             "uproot_waypoints": [{"t_s": round(w.t - t0, 6), "position_m": _rows(w.position),
-                                  "orientation_xyzw": _rows(w.orientation)} for w in waypoints]}
+                                  "orientation_xyzw": _rows(w.orientation)} for w in waypoints],
+            "target": target or {}}
 
 
 def sampled(doc: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:

@@ -65,6 +65,13 @@ def report_html(summary: dict[str, Any], video: str | None = None) -> str:
         f"(simulated), total {t['total']:.1f} s; split "
         + ", ".join(f"{k} {v:.1f} s" for k, v in t["split"].items()) + ".</p>",
     ]
+    cycle = summary.get("cycle_per_mushroom_s")
+    if cycle:
+        arm = ", ".join(f"{k} {v:.2f} s" for k, v in cycle["arm_motion_split"].items())
+        ref = "; ".join(f"{html.escape(k)}: {v} s" for k, v in cycle["reference_whole_cycle_s"].items())
+        parts.append(f"<p>The cycle per mushroom: scan {cycle['scan']:.1f} s, perception {cycle['perception']:.1f} s, "
+                     f"grasp {cycle['grasp']:.2f} s, plan {cycle['plan']:.1f} s (wall time on this machine), "
+                     f"arm motion <b>{cycle['arm_motion']:.2f} s</b> ({arm}). Whole cycles published: {ref}.</p>")
     if video:
         parts.append(f'<video src="{html.escape(video)}" controls style="max-width:100%"></video>')
     if summary.get("recording"):
