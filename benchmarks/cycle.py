@@ -8,7 +8,11 @@ same seeds) under cumulative settings, from the earlier cycle's parameters to to
     + cartesian  descent and lift at 0.25 m/s, 3 m/s^2
     + no park    scan from the drop-off (park only where the arm would hide the bed)
     + drop       0.3 s drop wait
-    + limits     free-space moves at 0.8 / 0.5 / 0.5 of the limits (the defaults)
+    + limits     free-space moves at 0.8 / 0.5 / 0.5 of the limits
+    + cartesian 0.4  descent and lift at 0.4 m/s, 5 m/s^2
+    + limits 0.9     free-space moves at 0.9 / 0.7 / 0.7 of the limits
+
+Each row says whether its settings are the defaults (``is_defaults``).
 
 The timing is today's (Ruckig, jerk-limited) in every row; with the trapezoidal timing it replaced
 and the earlier parameters the harvest benchmark measured 8.2 s (singles) and 9.0 s (clusters) of arm
@@ -36,6 +40,8 @@ STEPS: tuple[tuple[str, dict[str, object]], ...] = (
     ("+ no park", {"scan_from": "drop-off"}),
     ("+ drop", {"drop_wait_s": 0.3}),
     ("+ limits", {"speed_fraction": 0.8, "accel_fraction": 0.5, "jerk_fraction": 0.5}),
+    ("+ cartesian 0.4", {"cartesian_speed_m_s": 0.4, "cartesian_accel_m_s2": 5.0}),
+    ("+ limits 0.9", {"speed_fraction": 0.9, "accel_fraction": 0.7, "jerk_fraction": 0.7}),
 )
 
 
@@ -43,6 +49,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--beds", type=int, default=2, help="generated clustered beds besides the demo bed")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", default=None, help="comma-separated step numbers to run (default: all; the settings "
+                                                  "of the steps before are applied either way)")
     ap.add_argument("--out", default="benchmarks/results/cycle.json")
     args = ap.parse_args()
     beds = [("demo", demo_scene())] + [(f"cluster_{k}", generate_bed(5, 100 + k)) for k in range(args.beds)]
@@ -50,9 +58,12 @@ def main() -> None:
     harvest: dict[str, object] = {}
     rows = []
     t0 = time.perf_counter()
-    for name, change in STEPS:
+    wanted = None if args.steps is None else {int(k) for k in args.steps.split(",")}
+    for index, (name, change) in enumerate(STEPS):
         harvest.update(change)
         cfg = Config().replace(harvest=dict(harvest))
+        if wanted is not None and index not in wanted:
+            continue
         picks = harvested = 0
         arm_s = 0.0
         split: dict[str, float] = {}
@@ -65,7 +76,8 @@ def main() -> None:
                 arm_s += p["robot_s"]
                 for seg, v in p["segments_s"].items():
                     split[seg] = split.get(seg, 0.0) + v
-        row = {"step": name, "harvest": dict(harvest), "mushrooms": sum(len(sc.mushrooms) for _, sc in beds),
+        row = {"step": name, "harvest": dict(harvest), "is_defaults": cfg.harvest == defaults,
+               "mushrooms": sum(len(sc.mushrooms) for _, sc in beds),
                "harvested": harvested, "picks": picks,
                "arm_motion_per_harvested_s": round(arm_s / max(harvested, 1), 3),
                "arm_motion_per_pick_s": round(arm_s / max(picks, 1), 3),
@@ -73,7 +85,6 @@ def main() -> None:
         rows.append(row)
         print(f"{name:12s} {harvested}/{row['mushrooms']} in {picks} picks: {row['arm_motion_per_harvested_s']:.2f} s "
               f"of arm motion per harvested mushroom", flush=True)
-    assert cfg.harvest == defaults, "the last step must be the defaults"
     out = {"benchmark": "cycle", "beds": [b for b, _ in beds], "seed": args.seed, "steps": rows,
            "wall_s": round(time.perf_counter() - t0, 1)}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

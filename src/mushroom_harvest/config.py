@@ -444,15 +444,15 @@ class HarvestConfig:
     arm_base_y_m: float = _field(0.0, "Panda base position, y (m)", -3.0, 3.0)
     arm_base_z_m: float = _field(0.0, "Panda base height (the casing surface is at the bed's casing_height) (m)",
                                  -2.0, 2.0)
-    speed_fraction: float = _field(0.8, "free-space moves: fraction of the Panda's joint velocity limits",
+    speed_fraction: float = _field(0.9, "free-space moves: fraction of the Panda's joint velocity limits",
                                    0.0, 1.0)
-    accel_fraction: float = _field(0.5, "free-space moves: fraction of the Panda's joint acceleration limits",
+    accel_fraction: float = _field(0.7, "free-space moves: fraction of the Panda's joint acceleration limits",
                                    0.0, 1.0)
-    jerk_fraction: float = _field(0.5, "free-space moves: fraction of the Panda's joint jerk limits (7500 rad/s^3)",
+    jerk_fraction: float = _field(0.7, "free-space moves: fraction of the Panda's joint jerk limits (7500 rad/s^3)",
                                   0.0, 1.0)
     approach_height_m: float = _field(0.06, "pre-grasp pose: TCP this far above the grasp (m)", 0.0, 0.5)
-    cartesian_speed_m_s: float = _field(0.25, "TCP speed of the straight descent and lift (m/s)", 0.0, 1.0)
-    cartesian_accel_m_s2: float = _field(3.0, "TCP acceleration of the straight descent and lift (m/s^2)",
+    cartesian_speed_m_s: float = _field(0.4, "TCP speed of the straight descent and lift (m/s)", 0.0, 1.0)
+    cartesian_accel_m_s2: float = _field(5.0, "TCP acceleration of the straight descent and lift (m/s^2)",
                                          0.0, 20.0)
     lift_clear_m: float = _field(0.08, "after the plan, lift the TCP to this height above the casing (m)",
                                  0.0, 0.5)
