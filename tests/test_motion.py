@@ -194,3 +194,12 @@ def test_the_arm_scans_from_the_drop_off_and_parks_only_where_it_hides_the_bed()
     camera = poses[0][:3, 3]
     between = 0.5 * camera + 0.5 * np.array([0.0, 0.0, 0.0])
     assert hides_bed(between[None], 0.01, poses, bed) == [0]
+
+
+def test_a_straight_line_of_no_length_is_a_rest_not_an_error() -> None:
+    """A lift that already starts at its height: two samples at rest, within every limit."""
+    from mushroom_harvest.motion.trajectory import time_dense_path
+
+    qs = np.stack([PARK_Q, PARK_Q + 1e-10, PARK_Q + 2e-10])
+    t, q, qd, _ = time_dense_path(qs, 1e-7, 0.4, 5.0, Fractions())
+    assert len(t) == 2 and np.allclose(q[-1], qs[-1]) and not qd.any() and check_limits(t, q) == []

@@ -135,12 +135,15 @@ def time_dense_path(qs: np.ndarray, length_m: float, speed_m_s: float, accel_m_s
     """Time a dense joint path ``qs`` (IK samples of a straight TCP line of ``length_m``, evenly
     spaced) rest to rest at the TCP speed and acceleration and within the joint limits."""
     n = len(qs)
-    if n < 2 or float(np.abs(qs[-1] - qs[0]).max()) < 1e-12:
-        return np.zeros(1), qs[:1].copy(), np.zeros((1, 7)), np.zeros((1, 7))
+    still = (np.array([0.0, dt]), np.stack([qs[0], qs[-1]]), np.zeros((2, 7)), np.zeros((2, 7)))
+    if n < 2 or float(np.abs(qs[-1] - qs[0]).max()) < 1e-9:
+        return still                   # nothing to move (a lift that starts at its height)
     s_grid = np.linspace(0.0, 1.0, n)
     spline = CubicSpline(s_grid, qs, axis=0) if n > 2 else make_interp_spline(s_grid, qs, k=1, axis=0)
     dq_ds = np.abs(spline(s_grid, 1)).max(axis=0)
     moving = dq_ds > 1e-9
+    if not moving.any():
+        return still
     scale = max(length_m, 1e-9)
     # the TCP's own jerk is left to the joints' bound: a straight line's TCP jerk is s''' L
     bound = np.array([speed_m_s / scale, accel_m_s2 / scale, np.inf])
