@@ -157,9 +157,10 @@ from .perception.commands import scan_cmd  # noqa: E402
 
 cli.add_command(scan_cmd)
 
-from .grasping.commands import grasp_cmd, grasp_data_cmd, train_vgn_cmd  # noqa: E402
+from .grasping.commands import grasp_cmd, grasp_data_cmd, grasp_eval_cmd, train_vgn_cmd  # noqa: E402
 
 cli.add_command(grasp_cmd)
+cli.add_command(grasp_eval_cmd)
 cli.add_command(grasp_data_cmd)
 cli.add_command(train_vgn_cmd)
 

@@ -476,6 +476,8 @@ class HarvestConfig:
     max_picks: int = _field(40, "attempt limit of the whole loop", 0, 10000)
     disturbed_mm: float = _field(2.0, "a neighbour whose apex moved more than this was disturbed (mm)", 0.0, 100.0)
     detector: str = _field("analytic", "grasp detector", choices=("analytic", "vgn"))
+    vgn_weights: str = _field("", "VGN's network for detector vgn: this project's checkpoint or VGN's own weights "
+                                  "(e.g. ethz-asl/vgn's vgn_conv.pth, docs/grasping.md); empty: the shipped checkpoint")
     uproot_control: str = _field(
         "open-loop", "open-loop: the arm replays the plan MPPI made in the master; closed-loop: MPPI re-plans every "
                      "control period from a master re-synchronised with the robot's sensing (needs mppi.engine "

@@ -2,14 +2,18 @@
 
 - ``grasp``: the ``Grasp`` value (world frame; the hand's +z is the approach, fingers close
   along y, position the TCP);
-- ``network``: VGN's 3D CNN (Breyer et al. 2020) and its checkpoint file;
-- ``vgn``: VGN inference and post-processing (``VgnDetector``);
+- ``network``: VGN's 3D CNN (Breyer et al. 2020), its checkpoint file and VGN's own weights
+  (``load_weights``: this project's layout or ethz-asl/vgn's, by a key map);
+- ``vgn``: VGN inference and post-processing (``VgnDetector``), the grasp conventions of this
+  project's network and of VGN's published one (``GraspConvention``);
 - ``analytic``: top-down antipodal grasps on the detected caps (``AnalyticDetector``);
 - ``trial``: a simulated close-and-lift grasp trial at f_safe (``GraspTrialSim``);
 - ``data``: self-supervised grasp data on generated beds (VGN's recipe), its on-disk format;
 - ``train``: training VGN on that data on a CPU (or ``--device cuda``);
 - ``select``: target selection, the best grasps matched to the nearest mushroom;
-- ``commands``: ``mushroom-harvest grasp``, ``grasp-data``, ``train-vgn``.
+- ``evaluate``: a detector's top grasp on the selected target tried on the true bed (``grasp-eval``
+  and ``benchmarks/grasp.py``);
+- ``commands``: ``mushroom-harvest grasp``, ``grasp-eval``, ``grasp-data``, ``train-vgn``.
 
 See ``docs/grasping.md``.
 """
@@ -38,16 +42,30 @@ class GraspDetector(Protocol):
 
 
 def make_detector(name: str = "analytic", checkpoint: str | Path | None = None,
-                  cfg: Config | None = None) -> GraspDetector:
-    """``"analytic"`` or ``"vgn"`` (``checkpoint`` None: the shipped one)."""
+                  cfg: Config | None = None, weights: str | Path | None = None) -> GraspDetector:
+    """``"analytic"`` or ``"vgn"``.
+
+    VGN's network comes from ``weights`` (a file in this project's checkpoint format or VGN's
+    own state-dict layout, e.g. ethz-asl/vgn's ``vgn_conv.pth``; ``network.load_weights``), else
+    ``checkpoint`` (the same, the older name), else ``harvest.vgn_weights`` of ``cfg`` where the
+    configuration has it and it is set, else the shipped checkpoint. ``weights`` or
+    ``checkpoint`` with the analytic detector is an error: it has no network."""
     cfg = cfg or Config()
+    if name not in DETECTORS:
+        raise ConfigError(f"--detector = {name!r}: must be one of {', '.join(DETECTORS)}")
+    if weights is not None and checkpoint is not None:
+        raise ConfigError("--weights and --checkpoint both given: give one (either reads both layouts)")
+    path = weights if weights is not None else checkpoint
     if name == "analytic":
+        if path is not None:
+            flag = "--weights" if weights is not None else "--checkpoint"
+            raise ConfigError(f"{flag} = {path}: only the vgn detector has a network (--detector vgn)")
         from .analytic import AnalyticDetector
         return AnalyticDetector(cfg)
-    if name == "vgn":
-        from .vgn import VgnDetector
-        return VgnDetector.from_checkpoint(checkpoint, cfg)
-    raise ConfigError(f"--detector = {name!r}: must be one of {', '.join(DETECTORS)}")
+    from .vgn import VgnDetector
+    if path is None:
+        path = getattr(cfg.harvest, "vgn_weights", None) or None
+    return VgnDetector.from_checkpoint(path, cfg)
 
 
 __all__ = ["DETECTORS", "Grasp", "GraspDetector", "TargetSelection", "make_detector", "select_target"]

@@ -1,4 +1,4 @@
-"""``mushroom-harvest grasp``, ``grasp-data`` and ``train-vgn``."""
+"""``mushroom-harvest grasp``, ``grasp-eval``, ``grasp-data`` and ``train-vgn``."""
 
 from __future__ import annotations
 
@@ -13,6 +13,9 @@ from . import DETECTORS, make_detector, select_target
 from .grasp import Grasp
 from .select import TargetSelection
 
+WEIGHTS_HELP = ("VGN's network (--detector vgn): this project's checkpoint or VGN's own weights, e.g. "
+                "ethz-asl/vgn's vgn_conv.pth (default: the shipped checkpoint; docs/grasping.md)")
+
 
 def grasps_json(grasps: list[Grasp], selection: TargetSelection | None) -> dict[str, object]:
     """``{"grasps": [...], "target": {"mushroom_index": i, "grasp_index": j} or null}``."""
@@ -25,8 +28,10 @@ def grasps_json(grasps: list[Grasp], selection: TargetSelection | None) -> dict[
 @click.option("--scene", "scene_path", type=click.Path(dir_okay=False), required=True, help="bed file (.yaml/.json)")
 @click.option("--detector", type=click.Choice(DETECTORS), default="analytic", show_default=True,
               help="analytic: top-down across each detected cap; vgn: the network on the TSDF")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None,
+              help=WEIGHTS_HELP)
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None,
-              help="VGN checkpoint (default: the shipped one)")
+              help="the same as --weights (the older name)")
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the scan's noise and pose errors")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None, help="parameters (YAML)")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="output folder")
@@ -34,7 +39,7 @@ def grasps_json(grasps: list[Grasp], selection: TargetSelection | None) -> dict[
               help="also write a Rerun recording (.rrd): the cloud, the detections, every grasp and the chosen "
                    "target, the bed file's mushrooms")
 def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int, config_path: str | None,
-              out: str, rerun_path: str | None = None) -> None:
+              out: str, rerun_path: str | None = None, weights: str | None = None) -> None:
     """Scan a bed, detect grasps and choose the target (Algorithm 1 lines 2-6).
 
     Writes DIR/grasps.json (ranked grasps and the target), DIR/detections.json (the perception's
@@ -49,7 +54,7 @@ def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int,
         check_rrd_path(rerun_path)
     scene = load_scene(scene_path)
     cfg = load_config(config_path)
-    det = make_detector(detector, checkpoint, cfg)
+    det = make_detector(detector, checkpoint, cfg, weights=weights)
     result = scan_scene(scene, cfg.perception, seed=seed)
     grasps = det.detect(result.fusion, result.detections)
     sel = select_target(grasps, result.detections)
@@ -72,6 +77,36 @@ def grasp_cmd(scene_path: str, detector: str, checkpoint: str | None, seed: int,
             rec.log_perception(result)
             rec.log_grasps(grasps, sel, result.detections)
         click.echo(f"wrote {rerun_path}")
+
+
+@click.command("grasp-eval")
+@click.option("--scene", "scene_paths", type=click.Path(dir_okay=False), multiple=True, required=True,
+              help="bed file (.yaml/.json); repeat for more beds")
+@click.option("--detector", type=click.Choice(DETECTORS), default="analytic", show_default=True,
+              help="analytic: top-down across each detected cap; vgn: the network on the TSDF")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None, help=WEIGHTS_HELP)
+@click.option("--seed", type=int, default=0, show_default=True, help="seed of the scans' noise and pose errors")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None, help="parameters (YAML)")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="output folder")
+def grasp_eval_cmd(scene_paths: tuple[str, ...], detector: str, weights: str | None, seed: int,
+                   config_path: str | None, out: str) -> None:
+    """Try a detector's top grasp on each bed's selected target in simulation.
+
+    Each bed is scanned by the simulated camera, the target chosen as the harvesting loop does,
+    and the top grasp on it executed on the true bed: closed at f_safe, held and lifted 5 cm
+    without the squeeze exceeding f_safe. Writes DIR/grasp_eval.json: {detector, trials,
+    successes, success_rate, per_bed: [{scene, target_id, success, reason}]}."""
+    from .evaluate import grasp_eval
+
+    scenes = [(path, load_scene(path)) for path in scene_paths]   # every bed checked before any work
+    cfg = load_config(config_path)
+    det = make_detector(detector, None, cfg, weights=weights)
+    o = Path(out)
+    o.mkdir(parents=True, exist_ok=True)
+    doc = grasp_eval(scenes, det, detector, cfg, seed=seed, progress=lambda m: click.echo(m, err=True))
+    (o / "grasp_eval.json").write_text(json.dumps(doc, indent=2))
+    click.echo(f"{detector}: {doc['successes']} of {doc['trials']} targets grasped and lifted within f_safe")
+    click.echo(f"wrote {out}/grasp_eval.json")
 
 
 @click.command("grasp-data")

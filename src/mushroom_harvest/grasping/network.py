@@ -11,10 +11,19 @@ The checkpoint is a ``torch.save`` dictionary of tensors and plain values only (
 ``weights_only=True``: loading never runs code from the file):
 ``{"format": CHECKPOINT_FORMAT, "net": {...NetConfig...}, "train": {...training settings and
 results...}, "state_dict": {...}}``.
+
+VGN's own weights (ethz-asl/vgn, e.g. its released ``vgn_conv.pth``) are a bare state dict in VGN's
+layout: ``encoder.conv1..3``, ``decoder.conv1..3``, ``conv_qual``, ``conv_rot``, ``conv_width``
+(each ``.weight`` and ``.bias``), the same tensors as ``VgnNet``'s ``enc1..3``, ``dec1..3``,
+``qual``, ``rot``, ``width`` (``VGN_KEY_MAP``; VGN's decoder upsamples to 10, 20 and 40 voxels after
+its three convolutions, as ``VgnNet.features`` does at resolution 40). ``load_weights`` reads
+either layout, or a bare state dict in this project's layout, and says which it found: the layout
+decides the grasp conventions the network was trained with (``vgn.GraspConvention``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -26,6 +35,17 @@ from torch import nn
 from ..config import ConfigError
 
 CHECKPOINT_FORMAT = "mushroom-harvest vgn v1"
+
+#: VGN's module names (ethz-asl/vgn ``networks.py``, ``ConvNet``) -> ``VgnNet``'s.
+VGN_KEY_MAP: dict[str, str] = {
+    "encoder.conv1": "enc1", "encoder.conv2": "enc2", "encoder.conv3": "enc3",
+    "decoder.conv1": "dec1", "decoder.conv2": "dec2", "decoder.conv3": "dec3",
+    "conv_qual": "qual", "conv_rot": "rot", "conv_width": "width",
+}
+
+#: What ``load_weights`` found in a file.
+LAYOUT_PROJECT = "mushroom-harvest"   # this project's checkpoint, or a bare state dict of ``VgnNet``
+LAYOUT_VGN = "ethz-asl/vgn"           # a bare state dict in VGN's layout
 
 
 #: Filters of the encoder's or decoder's three stages.
@@ -124,14 +144,14 @@ def save_checkpoint(path: str | Path, net: VgnNet, train: dict[str, Any]) -> Non
     torch.save({"format": CHECKPOINT_FORMAT, "net": net.cfg.to_dict(), "train": train, "state_dict": state}, path)
 
 
-def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[VgnNet, dict[str, Any]]:
-    """The network of a checkpoint (in eval mode) and its training record. Any wrong, truncated
-    or mismatched file is one ConfigError line; nothing in the file is executed."""
+def _read(path: str | Path, device: str, what: str) -> Any:
+    """``torch.load(weights_only=True)`` of a file; a missing or unreadable one is one ConfigError
+    line. Storages saved on a GPU are mapped to ``device`` (VGN's release was saved from CUDA)."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"{p}: no such VGN checkpoint")
+        raise ConfigError(f"{p}: no such {what}")
     try:
-        data = torch.load(p, map_location=device, weights_only=True)
+        return torch.load(p, map_location=device, weights_only=True)
     except Exception as exc:  # the weights-only unpickler raises many kinds of error on a bad file
         text = str(exc).strip()
         if "Weights only load failed" in text:
@@ -140,19 +160,113 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[VgnNet, dict
             reason = f"refused by the weights-only loader: {why}"
         else:
             reason = text.splitlines()[0] if text else type(exc).__name__
-        raise ConfigError(f"{p}: not a readable VGN checkpoint ({reason[:200]})") from None
-    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{p}: not a mushroom-harvest VGN checkpoint (expected format {CHECKPOINT_FORMAT!r})")
-    try:
-        cfg = NetConfig.from_dict(data["net"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ConfigError(f"{p}: bad network configuration in the checkpoint ({exc})") from None
+        raise ConfigError(f"{p}: not a readable {what} ({reason[:200]})") from None
+
+
+def _load_into(p: Path, cfg: NetConfig, state: Mapping[str, Any], device: str) -> VgnNet:
     net = VgnNet(cfg)
     try:
-        net.load_state_dict(data["state_dict"], strict=True)
+        net.load_state_dict(dict(state), strict=True)
     except (KeyError, RuntimeError, TypeError) as exc:
         first = str(exc).strip().splitlines()
         raise ConfigError(f"{p}: weights do not match the network {asdict(cfg)} "
                           f"({' '.join(first[:2])[:200]})") from None
-    net.to(device).eval()
-    return net, dict(data.get("train", {}))
+    return net.to(device).eval()
+
+
+def _project_checkpoint(p: Path, data: dict[str, Any], device: str) -> tuple[VgnNet, dict[str, Any]]:
+    try:
+        cfg = NetConfig.from_dict(data["net"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{p}: bad network configuration in the checkpoint ({exc})") from None
+    return _load_into(p, cfg, data.get("state_dict", {}), device), dict(data.get("train", {}))
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> tuple[VgnNet, dict[str, Any]]:
+    """The network of a checkpoint (in eval mode) and its training record. Any wrong, truncated
+    or mismatched file is one ConfigError line; nothing in the file is executed."""
+    p = Path(path)
+    data = _read(p, device, "VGN checkpoint")
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise ConfigError(f"{p}: not a mushroom-harvest VGN checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    return _project_checkpoint(p, data, device)
+
+
+def from_vgn_layout(state: Mapping[str, Any]) -> dict[str, Any]:
+    """A state dict in VGN's layout renamed to ``VgnNet``'s (``VGN_KEY_MAP``); KeyError on a key
+    outside it."""
+    out = {}
+    for key, value in state.items():
+        module, _, leaf = key.rpartition(".")
+        out[f"{VGN_KEY_MAP[module]}.{leaf}"] = value
+    return out
+
+
+def to_vgn_layout(state: Mapping[str, Any]) -> dict[str, Any]:
+    """``VgnNet``'s state dict in VGN's layout (the inverse of ``from_vgn_layout``)."""
+    back = {v: k for k, v in VGN_KEY_MAP.items()}
+    out = {}
+    for key, value in state.items():
+        module, _, leaf = key.rpartition(".")
+        out[f"{back[module]}.{leaf}"] = value
+    return out
+
+
+def _keys(cfg: NetConfig | None = None) -> set[str]:
+    return set(VgnNet(cfg or NetConfig.scaled(0.1)).state_dict())
+
+
+def layout_of(state: Mapping[str, Any]) -> str | None:
+    """``LAYOUT_VGN``, ``LAYOUT_PROJECT`` or None: which network's parameter names ``state`` has
+    (exactly those, every one a tensor)."""
+    if not state or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        return None
+    own = _keys()
+    if set(state) == own:
+        return LAYOUT_PROJECT
+    if set(state) == {f"{k}.{leaf}" for k in VGN_KEY_MAP for leaf in ("weight", "bias")}:
+        return LAYOUT_VGN
+    return None
+
+
+def _shape_of(state: Mapping[str, torch.Tensor]) -> NetConfig:
+    """The filters of a ``VgnNet`` state dict, read from its weights' shapes."""
+    enc = cast(Filters, tuple(int(state[f"enc{i}.weight"].shape[0]) for i in (1, 2, 3)))
+    dec = cast(Filters, tuple(int(state[f"dec{i}.weight"].shape[0]) for i in (1, 2, 3)))
+    return NetConfig(40, enc, dec)
+
+
+def load_weights(path: str | Path, device: str = "cpu") -> tuple[VgnNet, dict[str, Any], str]:
+    """The network in any of the layouts this project reads, its record and the layout found:
+
+    - this project's checkpoint (``save_checkpoint``): its training record, ``LAYOUT_PROJECT``;
+    - a bare state dict of ``VgnNet``: ``LAYOUT_PROJECT``;
+    - a bare state dict in VGN's layout (ethz-asl/vgn's ``vgn_conv.pth``): renamed by
+      ``VGN_KEY_MAP``, ``LAYOUT_VGN``.
+
+    A missing file, one that is not a state dict, a layout that matches neither network or
+    weights of the wrong shape are one ConfigError line; nothing in the file is executed."""
+    p = Path(path)
+    data = _read(p, device, "VGN checkpoint or weights file")
+    if isinstance(data, dict) and "format" in data:
+        if data.get("format") != CHECKPOINT_FORMAT:
+            raise ConfigError(f"{p}: not a mushroom-harvest VGN checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+        net, record = _project_checkpoint(p, data, device)
+        return net, record, LAYOUT_PROJECT
+    if not isinstance(data, Mapping) or not data:
+        raise ConfigError(f"{p}: not a state dict (a mapping of parameter names to tensors) or a "
+                          f"mushroom-harvest VGN checkpoint: found {type(data).__name__}")
+    layout = layout_of(data)
+    if layout is None:
+        keys = sorted(str(k) for k in data)
+        raise ConfigError(f"{p}: the state dict's {len(keys)} keys match neither VGN's layout (encoder.conv1.weight, "
+                          f"..., conv_width.bias) nor this project's (enc1.weight, ..., width.bias); "
+                          f"found {', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''}")
+    state = from_vgn_layout(data) if layout == LAYOUT_VGN else dict(data)
+    try:
+        cfg = _shape_of(state)
+    except (KeyError, IndexError) as exc:
+        raise ConfigError(f"{p}: cannot read the network's shape from the state dict ({exc})") from None
+    net = _load_into(p, cfg, state, device)
+    record = {"source": layout, "file": p.name, "parameters": parameter_count(net), "net": cfg.to_dict()}
+    return net, record, layout
