@@ -53,7 +53,7 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
     assert sum(cycle["arm_motion_split"].values()) == pytest.approx(cycle["arm_motion"], abs=0.01)
 
 
-def assert_runnable(path, robot_s: float | None = None) -> dict:
+def assert_runnable(path, robot_s: float | None = None, waypoints: bool = True) -> dict:
     """A pick's trajectory.json loads with the robot adapter's checks (format, 7 joints, 1 kHz spacing,
     each segment at rest at both ends and starting where the last ended) and is within the Panda's
     position, velocity, acceleration and jerk limits by finite differences of its samples."""
@@ -62,7 +62,8 @@ def assert_runnable(path, robot_s: float | None = None) -> dict:
     traj = load_trajectory(path)
     assert check_limits(traj) == []
     doc = json.loads(path.read_text())
-    assert doc["sample_dt_s"] == 0.001 and doc["uproot_waypoints"] and doc["target"]["cap_diameter_m"] > 0.02
+    assert doc["sample_dt_s"] == 0.001 and doc["target"]["cap_diameter_m"] > 0.02
+    assert bool(doc["uproot_waypoints"]) == waypoints
     names = [seg["name"] for seg in doc["segments"]]
     assert "uproot" in names and names[-1] == "drop"
     if robot_s is not None:   # the file holds the whole motion the arm made
@@ -82,13 +83,37 @@ def test_export_plans_every_mushroom_of_one_scan_and_runs_nothing(tmp_path) -> N
     result = harvest(scene, cfg, seed=0, out=tmp_path, workers=1, executor="export")
     s = result.summary()
     assert [p["status"] for p in s["pick_log"]] == ["exported", "exported"], s["pick_log"]
-    assert s["executor"] == "export" and s["end_reason"] == "every detected mushroom planned and exported"
+    assert s["executor"] == "export" and s["end_reason"] == "every detected mushroom planned: 2 exported"
+    assert not list(tmp_path.rglob("executed.npz"))      # nothing ran, nothing to replay
     docs = [assert_runnable(tmp_path / f"pick_0{i}" / "trajectory.json") for i in (1, 2)]
     last = np.asarray(docs[0]["segments"][-1]["q_rad"][-1])
     assert np.allclose(docs[1]["segments"][0]["q_rad"][0], last, atol=1e-9)   # the second starts there
     assert not any(m["harvested"] for m in s["mushrooms"])
-    with pytest.raises(ConfigError, match="closed-loop"):   # it re-plans from sensing: nothing to export
+    with pytest.raises(ConfigError, match="cannot be exported"):   # it re-plans from sensing: nothing to export
         harvest(scene, cfg.replace(harvest={"uproot_control": "closed-loop"}), executor="export")
+    from mushroom_harvest.pipeline import resume_harvest
+
+    with pytest.raises(ConfigError, match="ran nothing to resume"):
+        resume_harvest(tmp_path)
+
+
+@pytest.mark.slow
+def test_a_park_before_the_scan_joins_the_next_pick_smoothly_and_replays(tmp_path) -> None:
+    """harvest.scan_from = park: the arm parks out of view before the second scan; that pick's file
+    starts with the park and goes on from its last commanded sample (no jump the robot would refuse),
+    and the run's executed motion, parks included, replays to the same bed."""
+    from mushroom_harvest.pipeline import HarvestLoop, RunRecorder, harvest
+
+    cfg = CFG.replace(mppi={"samples": 16, "horizon": 10}, harvest={"scan_from": "park"})
+    scene = generate_bed(2, 4, cluster_probability=0.0)
+    s = harvest(scene, cfg, seed=0, out=tmp_path, workers=1).summary()
+    assert len(s["pick_log"]) >= 2, s["pick_log"]
+    second = s["pick_log"][1]
+    doc = assert_runnable(tmp_path / "pick_02" / "trajectory.json", second["robot_s"])
+    assert doc["segments"][0]["name"] == "park" and second["segments_s"]["park"] > 0.5
+    assert "park" not in s["pick_log"][0]["segments_s"]      # the run starts parked
+    with HarvestLoop(scene, cfg, 0, RunRecorder(tmp_path), None, 1, False) as again:
+        again.replay()                             # raises if the replayed bed differs from the record
 
 
 def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:

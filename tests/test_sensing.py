@@ -192,7 +192,8 @@ def test_closed_loop_uproot_harvests_and_its_motion_replays(tmp_path) -> None:
     assert not s["mushrooms"][0]["bruised"]
     from test_harvest import assert_runnable
 
-    doc = assert_runnable(tmp_path / "pick_01" / "trajectory.json", pick["robot_s"])   # jerk-limited too
+    # jerk-limited too; a re-planned uproot has no waypoints of its own
+    doc = assert_runnable(tmp_path / "pick_01" / "trajectory.json", pick["robot_s"], waypoints=False)
     assert [seg["name"] for seg in doc["segments"]].count("uproot") == 1   # its periods as one segment
     with HarvestLoop(scene, cfg, 0, RunRecorder(tmp_path), None, 1, False) as again:
         again.replay()                             # raises if the replayed bed differs from the record

@@ -174,7 +174,7 @@ class HarvestResult:
             "cycle_per_mushroom_s": {   # where the time of one mushroom goes (computing: wall s here)
                 "scan": per.get("scan", 0.0), "perception": per.get("perception", 0.0),
                 "grasp": per.get("grasp", 0.0),
-                "plan": round(sum(per.get(k, 0.0) for k in ("plan", "motion", "closed_loop")), 3),
+                "plan": round(sum(per.get(k, 0.0) for k in ("plan", "motion", "park", "closed_loop")), 3),
                 "arm_motion": round(robot / max(done, 1), 3),
                 "arm_motion_split": {k: round(v / max(done, 1), 3) for k, v in arm.items()},
                 "reference_whole_cycle_s": dict(REFERENCE_CYCLE_S)},
@@ -215,7 +215,7 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
             while len(loop.picks) < cfg.harvest.max_picks:
                 scan, keep, t_scan = loop.perceive()                      # lines 2-4: scan, fuse, estimate
                 if not keep:
-                    end_reason = "every detected mushroom planned and exported" if loop.export else \
+                    end_reason = loop.export_end() if loop.export else \
                         "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
                     break
                 pick = loop.start_pick(scan, keep, t_scan)
@@ -226,12 +226,15 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
                 motion = loop.plan(pick, choice)                          # lines 7-9: Real2Sim, MPPI, arm
                 if motion is not None:
                     loop.execute(pick, choice, motion)                    # line 10, then judge
+                elif loop.export:   # the same scan would plan it the same way: not retried
+                    loop.tried[choice.place] = (loop.tried[choice.place][0], cfg.harvest.max_attempts)
                 loop.checkpoint(time.perf_counter() - wall0)
         except KeyboardInterrupt:
             loop.interrupted(time.perf_counter() - wall0)
             raise
         result = loop.result(end_reason, time.perf_counter() - wall0)
-        loop.recorder.checkpoint(loop, result.summary())
+        # a park before the last scan belongs to no pick: the resume record stays the last pick's
+        loop.recorder.checkpoint(loop, result.summary(), resume_record=not loop.moved)
         return result
 
 
@@ -241,6 +244,8 @@ def resume_harvest(out: Path, progress: Progress | None = None, workers: int | N
     the finished picks' executed motions replayed into a fresh real world (checked against the
     record), the loop's record of attempts restored, then the loop goes on from the next pass."""
     record = read_resume(out)
+    if record.get("executor", "sim") != "sim":
+        raise ConfigError(f"{out}: an export run (--executor export) ran nothing to resume from: run it again")
     scene = scene_from_dict(record["scene"], where=f"{out}/{RESUME_FILE}: scene")
     cfg = Config.from_dict(record["config"], where=f"{out}/{RESUME_FILE}: config")
     return harvest(scene, cfg, seed=int(record["seed"]), out=out, video=bool(record["video"]), progress=progress,
@@ -358,6 +363,13 @@ class RunRecorder:
         os.replace(tmp, folder / "executed.npz")
         pick.files["executed"] = f"{folder.name}/executed.npz"
 
+    def forget(self, pick: Pick) -> None:
+        """A pick starts: files an earlier run left under its folder name go (a stale trajectory.json
+        must not pass for this run's)."""
+        if self.out is not None:
+            for name in ("trajectory.json", "executed.npz"):
+                (self._folder(pick) / name).unlink(missing_ok=True)
+
     def trajectory(self, pick: Pick, segments: list[Any], waypoints: list[Any], cfg: Config,
                    target: dict[str, Any] | None = None) -> None:
         """The pick's segments as a robot stack runs them (``pick_NN/trajectory.json``, format in
@@ -459,6 +471,8 @@ class HarvestLoop:
         self.robot: Any = PlanOnly(self.world.sense().q_rad, cfg.gripper.max_opening_m) if self.export \
             else self.world
         self.first_scan: Any = None       # export: the bed does not change, one scan serves every pick
+        self.scan_reused = False
+        self.moved_wall_s = 0.0           # wall time of the check (and plan) of a park before the scan
         self.obstacles: tuple = ()        # the last master's mushrooms (the park's collision model)
         self.moved: list[Any] = []        # segments run before the current pick's scan (a park)
         self.ran: list[Any] = []          # the current pick's segments as run, the park included
@@ -502,6 +516,8 @@ class HarvestLoop:
         t0 = time.perf_counter()
         if self.first_scan is not None:
             scan = self.first_scan
+            t0 = time.perf_counter()       # a scan reused costs nothing
+            self.scan_reused = True
         else:
             self.clear_view()
             self.note(f"pick {k + 1}: scanning")
@@ -516,6 +532,15 @@ class HarvestLoop:
                 if not any(_same_place(d.apex, place) and n >= h.max_attempts for place, n in self.tried)]
         return scan, keep, time.perf_counter() - t0
 
+    def export_end(self) -> str:
+        """Why an export run ended: what of the scan's mushrooms it planned."""
+        done = sum(p.status == "exported" for p in self.picks)
+        if self.first_scan is None or not self.first_scan.detections:
+            return "no mushroom detected"
+        failed = len(self.picks) - done
+        return (f"every detected mushroom planned: {done} exported" + (f", {failed} could not be planned"
+                                                                        if failed else ""))
+
     def clear_view(self) -> None:
         """Park the arm first where, by its own model, it would hide part of the bed from a scan view
         (the drop-off pose does not, with the default cell: the arm scans from where it dropped),
@@ -525,18 +550,22 @@ class HarvestLoop:
         from .robot.executor import ExecutionLog
         from .sim.arm import ArmModel, UnreachableError
 
+        t0 = time.perf_counter()
         bed = self.perceived
-        q = self.robot.sense().q_rad
+        q = self.robot.commanded_q
         poses = arc_poses(self.cfg.perception.scan, self.cell, self.cfg.perception.scan.views)
         with ArmModel(self.cfg, self.world.base, bed, self.obstacles) as model:
             in_view = hides_bed(model.body_points(q), ARM_RADIUS_M, poses, self.cell)
             if not in_view and not (self.cfg.harvest.scan_from == "park" and np.abs(q - PARK_Q).max() > 1e-3):
+                self.moved_wall_s += time.perf_counter() - t0
                 return
             try:
                 seg = park_segment(model, q, self.cfg)
             except UnreachableError as exc:
                 self.note(f"the arm hides the bed but cannot park ({exc}): scanning from here")
                 return
+            finally:
+                self.moved_wall_s += time.perf_counter() - t0
         self.note("parking out of the camera's view")
         log = ExecutionLog()
         self.robot.execute([seg], log, self.frame)
@@ -558,10 +587,14 @@ class HarvestLoop:
         self.picks.append(pick)
         self.current, self.ran, self.moved = pick, list(self.moved), []
         self.waypoints, self.target_info = [], None     # the uproot's, once it is executed
+        self.recorder.forget(pick)
         for seg in self.ran:
             pick.robot_s += seg.duration_s
             pick.segments_s[seg.name] = round(pick.segments_s.get(seg.name, 0.0) + seg.duration_s, 3)
-        capture = float(scan.times_s.get("render", 0.0)) if t_scan > 0 else 0.0
+        if self.moved_wall_s:   # checking whether to park before the scan, and planning the park
+            pick.times_s["park"] = self.moved_wall_s
+        self.moved_wall_s = 0.0
+        capture = 0.0 if self.scan_reused else float(scan.times_s.get("render", 0.0))
         pick.times_s["scan"] = capture                      # the simulated camera's frames
         pick.times_s["perception"] = max(t_scan - capture, 0.0)   # ICP, fusion, estimation
         self.recorder.scan(pick, scan, [scan.detections[i] for i in keep], self.world.sim.time_s)
@@ -617,7 +650,7 @@ class HarvestLoop:
         # own axis does not change its collision cylinder)
         with ArmModel(cfg, world.base, bed, master.mushrooms) as model:
             try:
-                yaw = grasp_yaw(model, grip_point(spec), yaw, self.robot.sense().q_rad, grasp_opening_m(spec), spec.id,
+                yaw = grasp_yaw(model, grip_point(spec), yaw, self.robot.commanded_q, grasp_opening_m(spec), spec.id,
                                 h.approach_height_m)
             except UnreachableError as exc:
                 pick.status, pick.reason = "unreachable", str(exc)
@@ -648,7 +681,7 @@ class HarvestLoop:
                 opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
                 duration_s=float(plan.log.t_s[-1]))
             try:
-                segments = pick_segments(model, self.robot.sense().q_rad, uproot, target_spec, cfg,
+                segments = pick_segments(model, self.robot.commanded_q, uproot, target_spec, cfg,
                                          [s for s in master.mushrooms if s.id != index])
             except UnreachableError as exc:
                 pick.times_s["motion"] = time.perf_counter() - t0
@@ -668,7 +701,8 @@ class HarvestLoop:
         world = self.world
         target = choice.dets[choice.selection.mushroom_index]
         log = ExecutionLog()
-        self.waypoints = list(motion.plan.waypoints)
+        # the Cartesian waypoints the uproot's samples follow (a closed loop's re-planned as it went)
+        self.waypoints = [] if self.cfg.harvest.uproot_control == "closed-loop" else list(motion.plan.waypoints)
         spec = motion.target_spec
         self.target_info = {"apex_m": [round(float(v), 6) for v in spec.apex],
                             "cap_diameter_m": round(spec.cap_diameter, 6),
@@ -778,7 +812,8 @@ class HarvestLoop:
     def checkpoint(self, wall_s: float) -> None:
         """A pick is finished: its records, and the run's summary, report and resume record, now."""
         if self.current is not None and self.ran:
-            self.recorder.executed(self.current, self.ran)
+            if not self.export:    # what a resume replays; an export ran nothing
+                self.recorder.executed(self.current, self.ran)
             self.recorder.trajectory(self.current, self.ran, self.waypoints, self.cfg, self.target_info)
         self.current, self.ran = None, []
         self.finished = len(self.picks)
@@ -791,7 +826,8 @@ class HarvestLoop:
         self.picks = self.picks[:self.finished]
         summary = self.recorder.summary if self.recorder.summary is not None else \
             self.result("running", wall_s).summary()
-        summary.update({"end_reason": f"interrupted after {self.finished} picks (resume with harvest --resume)",
+        again = "run it again" if self.export else "resume with harvest --resume"
+        summary.update({"end_reason": f"interrupted after {self.finished} picks ({again})",
                         "wall_s": wall_s})
         self.recorder.checkpoint(self, summary, resume_record=False)
 
@@ -802,7 +838,8 @@ class HarvestLoop:
         with self.world.judging():
             apexes = {int(i): a.tolist() for i, a in self.world.apexes().items()}
         return {"format": 1, "scene": self.scene.to_dict(), "config": self.cfg.to_dict(), "seed": self.seed,
-                "video": self.video, "picks": [p.to_json() for p in self.picks[:self.finished]],
+                "executor": "export" if self.export else "sim", "video": self.video,
+                "picks": [p.to_json() for p in self.picks[:self.finished]],
                 "tried": [[p.tolist(), n] for p, n in self.tried], "held_at": self.held_at,
                 "pending": [[i, a.tolist()] for i, a in self.pending], "apexes_after": apexes,
                 "sim_time_s": self.world.sim.time_s,

@@ -9,7 +9,8 @@ Format 1 (every number SI: rad, rad/s, rad/s^2, N, m, s)::
                 "jerk_rad_s3"},                      # the Panda's datasheet values, 7 each
      "gripper": {"max_opening_m", "f_safe_N"},
      "segments": [{"name", "t_s": [n], "q_rad": [n][7], "qd_rad_s": [n][7], "qdd_rad_s2": [n][7],
-                   "grip_N": [n] or null, "open_to_m": float or null, "hold_s": float}, ...],
+                   "grip_N": [n] or null, "open_to_m": float or null, "hold_s": float,
+                   "notes": {...}}, ...],           # the uproot's: time_stretch, blend_s, blend_offset_mm
      "uproot_waypoints": [{"t_s", "position_m": [3], "orientation_xyzw": [4]}, ...],
      "target": {"apex_m": [3], "cap_diameter_m", "opening_m"}}   # the mushroom as perceived
 
@@ -18,7 +19,10 @@ starts and ends at rest and the next starts where it ended. ``open_to_m``: open 
 width at the segment's start; ``grip_N``: the total squeeze (both fingers) at each sample, null:
 the hand stays as it is; ``hold_s``: wait this long at the end holding position. The uproot's
 Cartesian waypoints (TCP position, hand orientation, at the plan's times from the uproot's start)
-are there for a stack that re-times the uproot itself; its joint samples already follow them.
+are there for a stack that re-times the uproot itself: the open-loop uproot's joint samples follow
+them with their corners blended (``notes.blend_s``, lagging them by half of it, ``blend_offset_mm``
+off their polyline) and stretched in time by ``notes.time_stretch``; a closed-loop uproot re-planned
+as it went, so its file has none (its samples are what ran).
 ``target``: the perceived mushroom the pick is for (its cap's width is where the fingers meet it,
 for a hand that can only be told a width) and the hand's opening before it closes.
 
@@ -69,7 +73,8 @@ def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoin
         segs.append({"name": seg.name, "t_s": _rows(seg.t), "q_rad": _rows(seg.q), "qd_rad_s": _rows(seg.qd),
                      "qdd_rad_s2": _rows(seg.qdd),
                      "grip_N": None if seg.grip_N is None else _rows(seg.grip_N),
-                     "open_to_m": seg.open_to_m, "hold_s": seg.hold_s})
+                     "open_to_m": seg.open_to_m, "hold_s": seg.hold_s,
+                     "notes": {k: float(v) for k, v in seg.notes.items()}})
     t0 = waypoints[0].t if waypoints else 0.0
     return {"format": 1, "joint_names": list(JOINT_NAMES), "sample_dt_s": SAMPLE_DT_S,
             "limits": {"position_lower_rad": LIMITS.lower.tolist(), "position_upper_rad": LIMITS.upper.tolist(),
@@ -80,24 +85,3 @@ def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoin
             "uproot_waypoints": [{"t_s": round(w.t - t0, 6), "position_m": _rows(w.position),
                                   "orientation_xyzw": _rows(w.orientation)} for w in waypoints],
             "target": target or {}}
-
-
-def sampled(doc: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """The whole trajectory of a document as one sampled motion (holds as repeated samples): times
-    and positions, to check by finite differences across the segments' joins too."""
-    dt = float(doc["sample_dt_s"])
-    qs: list[np.ndarray] = []
-    for seg in doc["segments"]:
-        q = np.asarray(seg["q_rad"], dtype=float)
-        qs.append(q if not qs else q[1:])
-        n_hold = round(float(seg["hold_s"]) / dt)
-        if n_hold:
-            qs.append(np.repeat(q[-1:], n_hold, axis=0))
-    q = np.concatenate(qs)
-    # the last sample of a segment may come sooner than dt: its real times
-    t = [0.0]
-    for seg in doc["segments"]:
-        ts = np.asarray(seg["t_s"], dtype=float)
-        t.extend((t[-1] + ts[1:] - ts[0]).tolist())
-        t.extend((t[-1] + dt * np.arange(1, round(float(seg["hold_s"]) / dt) + 1)).tolist())
-    return np.asarray(t), q

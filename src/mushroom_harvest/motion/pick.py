@@ -124,7 +124,10 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
-    t, q, qd, qdd = time_dense_path(path, length, h.cartesian_speed_m_s, h.cartesian_accel_m_s2, fractions(cfg))
+    try:
+        t, q, qd, qdd = time_dense_path(path, length, h.cartesian_speed_m_s, h.cartesian_accel_m_s2, fractions(cfg))
+    except ValueError as exc:
+        raise UnreachableError(f"the {what}: {exc}") from None
     return Segment(what, t, q, qd, qdd=qdd)
 
 
@@ -137,7 +140,10 @@ def fractions(cfg: Config) -> Fractions:
 def free_move(model: ArmModel, start: np.ndarray, goal: np.ndarray, cfg: Config, name: str,
               opening_m: float | None) -> Segment:
     path = plan_joint_path(model, start, goal, cfg.harvest.rrt_time_s, opening_m)
-    t, q, qd, qdd = time_joint_path(path, fractions(cfg))
+    try:
+        t, q, qd, qdd = time_joint_path(path, fractions(cfg))
+    except ValueError as exc:
+        raise UnreachableError(f"the {name}: {exc}") from None
     return Segment(name, t, q, qd, qdd=qdd, notes={"rrt_waypoints": float(len(path))})
 
 
@@ -255,7 +261,10 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
     q_up = np.array(qs)
     _no_jumps(q_up, "uproot")
     # the plan's own timing, stretched only where the arm cannot follow it (full datasheet limits)
-    t_up, q_up, qd_up, qdd_up, stretch = spline_timing(t, q_up, Fractions())
+    try:
+        t_up, q_up, qd_up, qdd_up, stretch = spline_timing(t, q_up, Fractions())
+    except ValueError as exc:
+        raise UnreachableError(str(exc)) from None
     # the grip at each sample's plan time; the blend lags by n/2 samples
     grip = np.interp(t_up / stretch - 0.5 * n_blend * dt, plan.grip_t_s, plan.grip_N)
     corner_mm = float(polyline_distance(pos, np.array([w.position for w in plan.waypoints])).max() * 1e3)

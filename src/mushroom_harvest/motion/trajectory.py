@@ -20,7 +20,7 @@ Three kinds of segment make a pick:
   first-order bounds, then checked by finite differences and slowed until every limit holds
   (``q' s'`` for velocity; ``q' s'' + q'' s'^2`` and the jerk's extra terms are the reason for the check);
 - the uprooting segment: the IK of the plan's poses at the plan's own times, as a quintic spline at
-  rest (velocity and acceleration zero) at both ends, stretched uniformly in time only where it
+  rest (velocity and acceleration zero) at both ends, stretched uniformly in time only if it
   breaks a limit (a stretch by k divides velocity by k, acceleration by k^2, jerk by k^3).
 
 ``check_limits`` is the finite-difference check of all four limits a lab would run on an exported file.
@@ -202,7 +202,7 @@ def finite_differences(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.nda
     h = np.diff(t)[:, None]
     v = np.diff(q, axis=0) / h
     a = np.diff(v, axis=0) / (0.5 * (h[1:] + h[:-1])) if len(v) > 1 else np.zeros((0, q.shape[1]))
-    j = np.diff(a, axis=0) / h[1:-1] if len(a) > 1 else np.zeros((0, q.shape[1]))
+    j = np.diff(a, axis=0) / ((h[:-2] + h[1:-1] + h[2:]) / 3.0) if len(a) > 1 else np.zeros((0, q.shape[1]))
     return v, a, j
 
 

@@ -62,6 +62,11 @@ class Executor(Protocol):
     def time_s(self) -> float:
         """The robot's clock (s)."""
 
+    @property
+    def commanded_q(self) -> np.ndarray:
+        """The last joint positions commanded (rad): the next segment starts exactly there (the
+        measured ones differ by the tracking error, and a real controller rejects the jump)."""
+
     def sense(self) -> Sensed:
         """The robot's sensors now."""
 
@@ -69,13 +74,15 @@ class Executor(Protocol):
                 sensed: dict[str, Any] | None = None) -> list[tuple[str, float]]:
         """Run ``segments`` one after another (open the hand at a segment's start where it says so,
         track its samples with its squeeze, wait ``hold_s`` at its end); put the readings after the
-        lift and just before the drop into ``sensed``; return each segment's start time."""
+        lift and just before the drop into ``sensed`` (a robot that senses); return each segment's
+        start time."""
 
 
 class PlanOnly:
     """An executor that runs nothing (``harvest --executor export``): the arm is taken to be where
     each segment's last sample leaves it, the clock advances by the segments' durations, and the
-    sensors read that configuration at rest with the hand open and unloaded."""
+    sensors read that configuration at rest with the hand open and unloaded (it fills no ``sensed``
+    readings: there is nothing to sense)."""
 
     def __init__(self, q_rad: np.ndarray, opening_m: float) -> None:
         self.q = np.asarray(q_rad, dtype=float).copy()
@@ -85,6 +92,10 @@ class PlanOnly:
     @property
     def time_s(self) -> float:
         return self._t
+
+    @property
+    def commanded_q(self) -> np.ndarray:
+        return self.q.copy()
 
     def sense(self) -> Sensed:
         zero = np.zeros(7)

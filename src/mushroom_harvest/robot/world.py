@@ -173,6 +173,10 @@ class RealWorld:
     def time_s(self) -> float:
         return self.sim.time_s
 
+    @property
+    def commanded_q(self) -> np.ndarray:
+        return np.asarray(self.q_target, dtype=float).copy()
+
     def execute(self, segments: Sequence[Any], log: ExecutionLog, frame: Callable[[], None] | None = None,
                 sensed: dict[str, Any] | None = None) -> list[tuple[str, float]]:
         """Run a pick's segments (``robot.executor.Executor``; the same calls for a pick and for its
