@@ -10,7 +10,7 @@ qd, qdd, the squeeze along them, the hand's opening, a wait at the end) and hand
   last sample leaves it, so that the next pick is planned from there, and the loop writes every
   pick's ``trajectory.json`` for a robot stack to run (``robot/franka.py`` runs one on a Panda).
 
-A real-robot executor is a third class with the same three members; it would stream the samples
+A real-robot executor is a third class with the same four members; it would stream the samples
 to the arm at 1 kHz (libfranka's rate) and read the Franka's joint state, its external-force
 estimate and the hand's width (and fingertip force sensors, which the Franka Hand does not have).
 """
