@@ -41,7 +41,8 @@ from ..panda import LIMITS
 from ..planning.waypoints import Waypoint
 from .trajectory import SAMPLE_DT_S, Segment
 
-JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
+FORMAT = 1
+JOINT_NAMES: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 DECIMALS = 10
 
 
@@ -76,7 +77,7 @@ def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoin
                      "open_to_m": seg.open_to_m, "hold_s": seg.hold_s,
                      "notes": {k: float(v) for k, v in seg.notes.items()}})
     t0 = waypoints[0].t if waypoints else 0.0
-    return {"format": 1, "joint_names": list(JOINT_NAMES), "sample_dt_s": SAMPLE_DT_S,
+    return {"format": FORMAT, "joint_names": list(JOINT_NAMES), "sample_dt_s": SAMPLE_DT_S,
             "limits": {"position_lower_rad": LIMITS.lower.tolist(), "position_upper_rad": LIMITS.upper.tolist(),
                        "velocity_rad_s": LIMITS.velocity.tolist(), "acceleration_rad_s2": LIMITS.acceleration.tolist(),
                        "jerk_rad_s3": LIMITS.jerk.tolist()},

@@ -197,8 +197,10 @@ def rest(q: np.ndarray, duration_s: float, dt: float = SAMPLE_DT_S) -> tuple[np.
 
 
 def finite_differences(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Velocity, acceleration and jerk of the samples by backward differences (each an average of the
-    true derivative over its stencil, so a motion within its limits never reads above them)."""
+    """Velocity, acceleration and jerk of samples ``q`` (n, m) at ``t`` (n,): 1!, 2! and 3! times the
+    first, second and third divided differences, i.e. the derivative of the polynomial through 2, 3 or
+    4 consecutive samples, an average of the true derivative over them at any spacing (so a motion
+    within its limits never reads above them). The robot adapter's file check uses the same."""
     h = np.diff(t)[:, None]
     v = np.diff(q, axis=0) / h
     a = np.diff(v, axis=0) / (0.5 * (h[1:] + h[:-1])) if len(v) > 1 else np.zeros((0, q.shape[1]))

@@ -2,7 +2,8 @@
 
 An optional extra: the Panda library is not a dependency of the package. Loading, checking and
 converting a file (``load_trajectory``, ``check_limits``, ``scale_speed``, ``controller_stream``) need
-numpy and scipy only and run without a robot; only ``run_on_panda(..., dry_run=False)`` imports the
+only this package (the file format and the finite differences are ``motion.export``'s and
+``motion.trajectory``'s) and run without a robot; only ``run_on_panda(..., dry_run=False)`` imports the
 library, inside the function, and says how to install it when it is missing (``pip install
 panda-python``). Nothing here opens a connection other than to the robot's own address (libfranka's
 arm and hand ports); the library's Desk client (its web interface) is not used.
@@ -64,8 +65,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-FORMAT = 1
-JOINT_NAMES: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
+from ..motion.export import FORMAT, JOINT_NAMES
+from ..motion.trajectory import finite_differences as divided_differences
+
 LIMIT_KEYS = ("position_lower_rad", "position_upper_rad", "velocity_rad_s", "acceleration_rad_s2", "jerk_rad_s3")
 
 SPACING_TOL_S = 1e-9        # sample spacing equal to sample_dt_s within this (the last may be shorter)
@@ -348,17 +350,6 @@ def _waypoints(raw: Any, fail: Callable[[str], ValueError]) -> tuple[UprootWaypo
 
 
 # ----------------------------------------------------------------------------------------------- limit check
-
-
-def divided_differences(t_s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Velocity, acceleration and jerk of samples ``q`` (n, m) at ``t_s`` (n,) as 1!, 2! and 3! times the first,
-    second and third divided differences: each is the derivative of the polynomial through 2, 3 or 4 consecutive
-    samples, an average of the true derivative over them (any spacing, so the shorter last sample is exact too)."""
-    t = np.asarray(t_s, dtype=float)
-    d1 = np.diff(q, axis=0) / np.diff(t)[:, None]
-    d2 = np.diff(d1, axis=0) / (t[2:] - t[:-2])[:, None]
-    d3 = np.diff(d2, axis=0) / (t[3:] - t[:-3])[:, None]
-    return d1, 2.0 * d2, 6.0 * d3
 
 
 def rounding_bounds(t_s: np.ndarray, error_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
