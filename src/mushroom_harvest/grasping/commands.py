@@ -115,17 +115,33 @@ def grasp_eval_cmd(scene_paths: tuple[str, ...], detector: str, weights: str | N
 @click.option("--points", type=int, default=32, show_default=True, help="surface points per bed")
 @click.option("--yaws", type=int, default=6, show_default=True, help="rotations tried per point")
 @click.option("--max-mushrooms", type=int, default=10, show_default=True)
-@click.option("--workers", type=int, default=2, show_default=True, help="processes (one scene each at a time)")
+@click.option("--workers", type=int, default=2, show_default=True,
+              help="processes (one scene each at a time); with --ray local/auto without a cluster: its CPUs")
+@click.option("--ray", "ray_address", default=None, metavar="auto|local|ADDRESS",
+              help="one Ray task per scene: auto = the cluster this machine belongs to, else a private local "
+                   "one; local = always the private one; ADDRESS (host:port, ray://host:port) = that cluster "
+                   "(its nodes need this package installed). The files are the same as without --ray.")
+@click.option("--trial-dt", type=float, default=0.002, show_default=True,
+              help="physics step of the grasp trials (s); 2 ms agrees with 1 ms on 99.5% of trials "
+                   "(benchmarks/grasp_trials.py)")
 @click.option("--seed", type=int, default=0, show_default=True)
-def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms: int, workers: int, seed: int) -> None:
+def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms: int, workers: int,
+                   ray_address: str | None, trial_dt: float, seed: int) -> None:
     """Label grasps by simulated close-and-lift trials on generated beds (VGN's recipe)."""
+    from ..parallel import check_ray
     from .data import DataRecipe, generate
 
     if workers < 1:
         raise ConfigError(f"--workers = {workers}: must be >= 1")
-    recipe = DataRecipe(scenes=scenes, points=points, yaws=yaws, max_mushrooms=max_mushrooms)
-    r = generate(out, recipe, seed=seed, workers=workers, cfg=load_config(None), progress=click.echo)
-    click.echo(f"{r['generated']} scenes generated, {r['skipped']} already present, {r['wall_s']:.0f} s")
+    check_ray(ray_address)
+    cfg = load_config(None)
+    n = round(cfg.sim.control_dt_s / trial_dt) if trial_dt > 0 else 0
+    if n < 1 or abs(n * trial_dt - cfg.sim.control_dt_s) > 1e-9:
+        raise ConfigError(f"--trial-dt = {trial_dt}: must divide the control period {cfg.sim.control_dt_s} s")
+    recipe = DataRecipe(scenes=scenes, points=points, yaws=yaws, max_mushrooms=max_mushrooms, trial_dt_s=trial_dt)
+    r = generate(out, recipe, seed=seed, workers=workers, cfg=cfg, progress=click.echo, ray=ray_address)
+    click.echo(f"{r['generated']} scenes ({r['trials']} trials) generated, {r['skipped']} already present, "
+               f"{r['wall_s']:.0f} s")
 
 
 @click.command("train-vgn")

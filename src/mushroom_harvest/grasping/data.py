@@ -39,7 +39,6 @@ On-disk format (``DIR/``):
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
@@ -71,6 +70,8 @@ class DataRecipe:
     mushroom_fraction: float = 0.8
     depth_eps: float = 0.1        # VGN's eps: depth ~ U(-eps L, (1 + eps) L)
     views: int = 6
+    local_trials: bool = True     # close and lift with only the mushrooms near the grasp (trial.py)
+    trial_dt_s: float = 0.002     # the trials' physics step (s): agrees with 1 ms on 99.5% of trials
 
     def check(self) -> None:
         for name in ("scenes", "max_mushrooms", "points", "yaws", "views"):
@@ -137,8 +138,9 @@ def widest_run_middle(success: np.ndarray) -> int | None:
     return (best_mid + start) % n
 
 
-def generate_scene(k: int, root: Path, recipe: DataRecipe, seed: int, cfg: Config) -> dict[str, float]:
-    """Make, scan and label scene ``k``; write ``scene_k.npz``. Returns timings and counts."""
+def label_scene(k: int, recipe: DataRecipe, seed: int, cfg: Config) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Make, scan and label scene ``k``: its arrays (the file's contents) and timings and counts.
+    Pure in ``(k, recipe, seed, cfg)``: any process or cluster node makes the same arrays."""
     from ..perception.perceive import scan_scene
 
     ss = np.random.SeedSequence([seed, k])
@@ -154,7 +156,7 @@ def generate_scene(k: int, root: Path, recipe: DataRecipe, seed: int, cfg: Confi
     yaws = np.arange(recipe.yaws) * np.pi / recipe.yaws
     positions, quats, widths, labels, outcomes = [], [], [], [], []
     t1 = time.perf_counter()
-    with GraspTrialSim(scene, cfg) as trials:
+    with GraspTrialSim(scene, cfg, local=recipe.local_trials, physics_dt_s=recipe.trial_dt_s) as trials:
         for p, n in zip(pts, nrm, strict=True):
             depth = rng.uniform(-recipe.depth_eps * finger, (1.0 + recipe.depth_eps) * finger)
             tcp = p - n * (depth - (finger - TCP_FROM_FINGER_BASE_M))
@@ -178,23 +180,38 @@ def generate_scene(k: int, root: Path, recipe: DataRecipe, seed: int, cfg: Confi
         "trial_outcome": np.asarray(outcomes, dtype=np.int8).reshape(-1, recipe.yaws), "yaw": yaws,
         "scene_yaml": np.array(yaml.safe_dump(scene.to_dict(), sort_keys=False)),
     }
+    stats = {"scene": k, "scan_s": t_scan, "trials_s": t_trials, "points": len(labels),
+             "trials": len(labels) * recipe.yaws, "positives": int(np.sum(labels)), "mushrooms": len(scene.mushrooms)}
+    return arrays, stats
+
+
+def write_scene(root: Path, k: int, arrays: dict[str, np.ndarray]) -> Path:
+    """Write scene ``k`` atomically (a temporary file renamed: an interrupted run leaves no half file)."""
     tmp = root / f".scene_{k:05d}.{os.getpid()}.tmp.npz"
     np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, scene_path(root, k))
-    return {"scene": k, "scan_s": t_scan, "trials_s": t_trials, "points": len(labels),
-            "positives": int(np.sum(labels)), "mushrooms": len(scene.mushrooms)}
+    path = scene_path(root, k)
+    os.replace(tmp, path)
+    return path
 
 
-def _work(args: tuple[int, str, DataRecipe, int, Config]) -> dict[str, float]:
-    k, root, recipe, seed, cfg = args
-    return generate_scene(k, Path(root), recipe, seed, cfg)
+def generate_scene(k: int, root: Path, recipe: DataRecipe, seed: int, cfg: Config) -> dict[str, float]:
+    """Make, scan and label scene ``k`` and write ``scene_k.npz``. Returns timings and counts."""
+    arrays, stats = label_scene(k, recipe, seed, cfg)
+    write_scene(root, k, arrays)
+    return stats
 
 
 def generate(root: str | Path, recipe: DataRecipe, seed: int = 0, workers: int = 1, cfg: Config | None = None,
-             progress: Callable[[str], None] | None = None) -> dict[str, object]:
-    """Generate (or resume) a data set in ``root``: the scenes not yet on disk, in parallel over
-    ``workers`` processes. A ``meta.json`` from a different recipe or seed is refused."""
+             progress: Callable[[str], None] | None = None, ray: str | None = None) -> dict[str, object]:
+    """Generate (or resume) a data set in ``root``: the scenes not yet on disk, one task per scene
+    (``parallel.run_tasks``: ``workers`` local processes, or Ray with ``ray`` = auto, local or a
+    cluster's address). Each task returns its scene's arrays and this process writes the file, so
+    a cluster run writes the same files as a local one. A ``meta.json`` from a different recipe
+    or seed is refused."""
+    from ..parallel import check_ray, run_tasks
+
     recipe.check()
+    check_ray(ray)
     cfg = cfg or Config()
     out = Path(root)
     out.mkdir(parents=True, exist_ok=True)
@@ -209,27 +226,21 @@ def generate(root: str | Path, recipe: DataRecipe, seed: int = 0, workers: int =
                               f"{old.get('seed')}); use a new --out or the same settings to resume")
     meta_path.write_text(json.dumps(meta, indent=2))
     todo = [k for k in range(recipe.scenes) if not scene_path(out, k).exists()]
-    stats: list[dict[str, float]] = []
-    jobs = [(k, str(out), recipe, seed, cfg) for k in todo]
     t0 = time.perf_counter()
-    if workers <= 1:
-        results = map(_work, jobs)
-        pool = None
-    else:
-        pool = mp.get_context("spawn").Pool(workers)
-        results = pool.imap_unordered(_work, jobs)
-    try:
-        for s in results:
-            stats.append(s)
-            if progress:
-                progress(f"scene {int(s['scene'])}: {int(s['mushrooms'])} mushrooms, {int(s['positives'])}/"
-                         f"{int(s['points'])} points positive, scan {s['scan_s']:.1f} s, trials "
-                         f"{s['trials_s']:.1f} s ({len(stats)}/{len(todo)}, {time.perf_counter() - t0:.0f} s)")
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
-    return {"generated": len(stats), "skipped": recipe.scenes - len(todo), "wall_s": time.perf_counter() - t0}
+    done = trials = 0
+    for _, (arrays, s) in run_tasks(label_scene, [(k, recipe, seed, cfg) for k in todo], workers=workers, ray=ray):
+        write_scene(out, int(s["scene"]), arrays)
+        done += 1
+        trials += int(s["trials"])
+        if progress:
+            wall = time.perf_counter() - t0
+            eta = wall / done * (len(todo) - done)
+            progress(f"scene {int(s['scene'])}: {int(s['mushrooms'])} mushrooms, {int(s['positives'])}/"
+                     f"{int(s['points'])} points positive, scan {s['scan_s']:.1f} s, trials "
+                     f"{s['trials_s']:.1f} s ({done}/{len(todo)}, {trials / wall:.1f} trials/s, "
+                     f"{wall:.0f} s, ~{eta / 60:.0f} min left)")
+    return {"generated": done, "skipped": recipe.scenes - len(todo), "trials": trials,
+            "wall_s": time.perf_counter() - t0}
 
 
 @dataclass
