@@ -20,10 +20,18 @@ from mushroom_harvest.config import Config, ConfigError
 from mushroom_harvest.grasping import Grasp, TargetSelection, make_detector, select_target
 from mushroom_harvest.grasping.analytic import AnalyticDetector, grip_point
 from mushroom_harvest.grasping.commands import grasp_cmd
-from mushroom_harvest.grasping.data import DataRecipe, generate, load, sample_points, widest_run_middle
+from mushroom_harvest.grasping.data import (
+    DataRecipe,
+    GraspData,
+    generate,
+    load,
+    sample_points,
+    widest_run_middle,
+    yaw_equivalents,
+)
 from mushroom_harvest.grasping.grasp import frame_from_approach, top_down_orientation
 from mushroom_harvest.grasping.network import NetConfig, VgnNet, load_checkpoint, parameter_count, save_checkpoint
-from mushroom_harvest.grasping.train import TrainSettings, rotate_grid, scene_labels, train
+from mushroom_harvest.grasping.train import TrainSettings, make_batch, rotate_grid, scene_labels, train, vgn_loss
 from mushroom_harvest.grasping.trial import GraspTrialSim
 from mushroom_harvest.grasping.vgn import SHIPPED_CHECKPOINT, VgnDetector, VgnSettings, process, select
 from mushroom_harvest.hand import TCP_OFFSET_M, top_down
@@ -193,6 +201,30 @@ def test_centred_grasp_closes_holds_and_lifts_within_f_safe() -> None:
         assert sim.run(_single_grasp(dz=0.03)).outcome in ("slipped", "empty")   # pads on the dome only
 
 
+def test_local_trials_give_the_whole_beds_outcomes_with_fewer_mushrooms() -> None:
+    """Only the mushrooms near the hand take part in the close and lift: on a clustered bed the
+    outcome of top-down grasps on every cap at two yaws is the whole bed's, while the bed each
+    trial simulates holds fewer mushrooms. (A borderline contact can end differently: fingers
+    pressing two caps apart at the speed where the close is judged finished; the benchmark
+    ``grasp_trials.py`` counts how often over the data's trials.)"""
+    from mushroom_harvest.scene import generate_bed
+
+    cfg = Config()
+    scene = generate_bed(7, seed=11)
+    grasps = []
+    for m in scene.mushrooms:
+        tcp = bed_grip_point(m)
+        grasps += [Grasp(tcp, top_down_orientation(yaw), 0.08, 1.0) for yaw in (0.3, 1.9)]
+    with GraspTrialSim(scene, cfg, local=False) as whole, GraspTrialSim(scene, cfg) as local:
+        a = [whole.run(g) for g in grasps]
+        b = [local.run(g) for g in grasps]
+        sizes = [len(key) for key in local._beds]
+    assert [x.outcome for x in a] == [x.outcome for x in b]
+    assert [x.mushroom_id for x in a] == [x.mushroom_id for x in b]
+    assert sum(x.success for x in a) >= len(scene.mushrooms) // 2      # the grasps are not all failures
+    assert sizes and max(sizes) < len(scene.mushrooms)
+
+
 def test_a_grasp_that_needs_more_than_f_safe_to_hold_fails() -> None:
     """With f_safe at 0.3 N, friction 0.3 holds at most ~0.09 N: less than the cap's weight."""
     weak = Config().replace(gripper={"f_safe_N": 0.3})
@@ -223,8 +255,6 @@ def test_sample_points_prefers_mushrooms_and_upward_normals() -> None:
 
 
 def test_quarter_turn_moves_grid_and_labels_together() -> None:
-    from mushroom_harvest.grasping.data import GraspData
-
     res, v = 40, 0.0075
     origin = np.array([-0.15, -0.15, -0.05])
     pos = np.array([[0.05, 0.02, 0.03], [-0.08, 0.11, 0.0]])
@@ -245,6 +275,47 @@ def test_quarter_turn_moves_grid_and_labels_together() -> None:
         twin_closing = Rotation.from_quat(lab.quat[0, 1]).apply([0.0, 1.0, 0.0])
         np.testing.assert_allclose(twin_closing, -want, atol=1e-9)
     assert lab.width_vox[0] == pytest.approx(0.04 / v)
+
+
+def test_yaw_equivalents_are_the_frames_each_trial_used() -> None:
+    approach = np.array([0.3, -0.2, -0.93])
+    yaws = np.arange(6) * np.pi / 6
+    outcome = np.array([[1, 0, 0, 0, 4, 1],      # yaws 1-3 worked: the label is the middle one, yaw 2
+                        [1, 1, 2, 3, 4, 5]])     # nothing worked: stored at yaw 0
+    stored = np.stack([frame_from_approach(approach, yaws[2]).as_quat(), frame_from_approach(approach, 0.0).as_quat()])
+    eq, ok = yaw_equivalents(stored, outcome, yaws)
+    assert ok.tolist() == (outcome == 0).tolist()
+    for p in range(2):
+        for j, yaw in enumerate(yaws):
+            want = frame_from_approach(approach, yaw).as_quat()
+            assert abs(float(eq[p, j] @ want)) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_symmetric_loss_accepts_every_yaw_that_worked_and_no_other() -> None:
+    """A label whose trials worked at yaws 0 and 60 deg (stored: yaw 0): a prediction at 60 deg
+    is right for the symmetric loss and 60 deg wrong for VGN's; one at 120 deg (failed) is wrong
+    for both."""
+    res, v = 40, 0.0075
+    origin = np.array([-0.15, -0.15, -0.05])
+    yaws = np.arange(6) * np.pi / 6
+    outcome = np.array([[0, 1, 0, 1, 1, 1]])
+    stored = np.array([top_down_orientation(0.0)])
+    eq, ok = yaw_equivalents(stored, outcome, yaws)
+    data = GraspData(np.zeros((1, res, res, res), np.float32), origin[None], v, [np.array([[0.0, 0.0, 0.03]])],
+                     [stored], [np.array([0.04])], [np.array([1.0])], [0], None, [eq], [ok])
+
+    def rot_loss(yaw: float, symmetric: bool) -> tuple[float, float]:
+        _, batch = make_batch(data, np.array([0]), None, "cpu", symmetric=symmetric)
+        r = torch.tensor(top_down_orientation(yaw), dtype=torch.float32)[None]
+        _, st = vgn_loss(torch.tensor([0.9]), r, torch.tensor([0.04 / v]), batch, 1.0, 1.0)
+        return st["rot"], st["rot_deg"]
+
+    assert rot_loss(np.pi / 3, True)[0] < 1e-6
+    assert rot_loss(np.pi / 3, False)[0] == pytest.approx(1 - math.cos(np.pi / 6), abs=1e-5)
+    assert rot_loss(np.pi / 3, False)[1] == pytest.approx(0.0, abs=0.1)    # rot_deg: to the nearest that worked
+    for symmetric in (True, False):
+        loss, deg = rot_loss(2 * np.pi / 3, symmetric)
+        assert loss == pytest.approx(1 - math.cos(np.pi / 6), abs=1e-5) and deg == pytest.approx(60.0, abs=0.1)
 
 
 @pytest.mark.slow

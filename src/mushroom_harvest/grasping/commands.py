@@ -156,18 +156,21 @@ def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms:
 @click.option("--augment/--no-augment", default=True, show_default=True, help="random 90-deg rotations about z")
 @click.option("--free-negatives", type=int, default=32, show_default=True,
               help="free-space failures added per grid (0: VGN's labels only)")
+@click.option("--rotation-loss", type=click.Choice(["symmetric", "vgn"]), default="symmetric", show_default=True,
+              help="symmetric: the orientation error to the nearest yaw that worked (a round cap has many); "
+                   "vgn: to the label and its pi twin only")
 @click.option("--device", default="cpu", show_default=True, help="cpu or cuda[:N]")
 @click.option("--threads", type=int, default=0, show_default=True, help="torch CPU threads (0: torch's default)")
 @click.option("--seed", type=int, default=0, show_default=True)
 def train_vgn_cmd(data_dir: str, out: str, epochs: int, batch_scenes: int, lr: float, width_scale: float,
-                  val_fraction: float, augment: bool, free_negatives: int, device: str, threads: int,
-                  seed: int) -> None:
+                  val_fraction: float, augment: bool, free_negatives: int, rotation_loss: str, device: str,
+                  threads: int, seed: int) -> None:
     """Train VGN on grasp data; the checkpoint keeps the best validation epoch."""
     from .train import TrainSettings, train
 
     s = TrainSettings(epochs=epochs, batch_scenes=batch_scenes, lr=lr, val_fraction=val_fraction,
                       width_scale=width_scale, augment=augment, seed=seed, device=device, threads=threads,
-                      free_negatives=free_negatives)
+                      free_negatives=free_negatives, rotation_loss=rotation_loss)
     r = train(data_dir, out, s, progress=click.echo)
     last = r["history"][r["best_epoch"] - 1]
     click.echo(f"wrote {out}: {r['parameters']} parameters, {r['train_labels']} training labels "

@@ -256,6 +256,8 @@ class GraspData:
     label: list[np.ndarray]
     scenes: list[int]
     casing_z: np.ndarray | None = None   # (S,) casing height of each bed (m); None: 0
+    equivalent: list[np.ndarray] | None = None   # per scene (P, Y, 4): each point's grasp at every yaw
+    succeeded: list[np.ndarray] | None = None    # per scene (P, Y) bool: which of those yaws succeeded
 
     def __len__(self) -> int:
         return len(self.scenes)
@@ -268,6 +270,7 @@ def load(root: str | Path) -> GraspData:
     if not files:
         raise ConfigError(f"{out}: no scene_*.npz grasp data (make it with `mushroom-harvest grasp-data`)")
     grids, origins, pos, ori, wid, lab, ids, casing = [], [], [], [], [], [], [], []
+    equivalent, succeeded = [], []
     voxel = None
     for f in files:
         try:
@@ -281,10 +284,39 @@ def load(root: str | Path) -> GraspData:
                 lab.append(z["label"].astype(np.float32))
                 bed = yaml.safe_load(str(z["scene_yaml"])).get("bed", {}) if "scene_yaml" in z else {}
                 casing.append(float(bed.get("casing_height", 0.0)))
+                if "trial_outcome" in z and "yaw" in z:
+                    eq, ok = yaw_equivalents(z["orientation"], z["trial_outcome"], z["yaw"])
+                else:   # a file without every yaw's outcome: the label is the only answer
+                    eq, ok = z["orientation"][:, None, :], z["label"][:, None] > 0
+                equivalent.append(eq)
+                succeeded.append(ok)
         except (OSError, KeyError, ValueError, AttributeError, yaml.YAMLError) as exc:
             raise ConfigError(f"{f}: not a grasp data scene file ({exc})") from exc
         ids.append(int(f.stem.split("_")[1]))
-    return GraspData(np.stack(grids), np.stack(origins), float(voxel), pos, ori, wid, lab, ids, np.asarray(casing))
+    return GraspData(np.stack(grids), np.stack(origins), float(voxel), pos, ori, wid, lab, ids, np.asarray(casing),
+                     equivalent, succeeded)
+
+
+def yaw_equivalents(orientation: np.ndarray, outcome: np.ndarray, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every point's grasp at each yaw tried, ``(P, Y, 4)``, and which succeeded, ``(P, Y)``.
+
+    A point's trials share the approach and differ by the yaw about it (``frame_from_approach``
+    ends in ``Rz(yaw)``), and the stored orientation is the yaw that ``widest_run_middle`` chose
+    (yaw 0 for a failure), so yaw ``j``'s frame is ``stored * Rz(yaw_j - yaw_chosen)``. A button
+    cap is round: on a single cap every yaw of a top-down grasp succeeds, and these are the
+    equivalent answers the symmetric loss (``train.py``) accepts.
+    """
+    from scipy.spatial.transform import Rotation
+
+    ok = outcome == 0   # trial.OUTCOMES[0] == "success"
+    p, y = ok.shape
+    if p == 0:
+        return np.zeros((0, y, 4)), ok
+    chosen = np.array([widest_run_middle(row) or 0 for row in ok])
+    delta = yaws[None, :] - yaws[chosen][:, None]                      # (P, Y)
+    base = Rotation.from_quat(np.repeat(orientation, y, axis=0))
+    turn = Rotation.from_euler("z", delta.reshape(-1, 1))
+    return (base * turn).as_quat().reshape(p, y, 4), ok
 
 
 def scene_of(path: str | Path) -> Scene:
