@@ -108,9 +108,17 @@ class VgnNet(nn.Module):
         x = fn.interpolate(fn.relu(self.dec2(x)), size=r // 2)
         return fn.interpolate(fn.relu(self.dec3(x)), size=r)
 
+    def head_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The three heads as one convolution of 6 output channels (quality, quaternion, width):
+        the same numbers as the three, one pass over the features (on a CPU, three 5^3
+        convolutions over 40^3 voxels cost ~3x one: each re-reads the 16 x 5^3 neighbourhoods)."""
+        weight = torch.cat([self.qual.weight, self.rot.weight, self.width.weight])
+        return weight, torch.cat([self.qual.bias, self.rot.bias, self.width.bias])
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        x = self.features(x)
-        return (torch.sigmoid(self.qual(x))[:, 0], fn.normalize(self.rot(x), dim=1), self.width(x)[:, 0])
+        weight, bias = self.head_weights()
+        out = fn.conv3d(self.features(x), weight, bias, padding=self.qual.kernel_size[0] // 2)
+        return torch.sigmoid(out[:, 0]), fn.normalize(out[:, 1:5], dim=1), out[:, 5]
 
     def heads_at(self, feat: torch.Tensor, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor,
                  k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -127,9 +135,8 @@ class VgnNet(nn.Module):
         kk = k[:, None] + dk.reshape(1, -1)
         patch = padded[b[:, None], :, ii, jj, kk]            # (N, kh^3, C)
         patch = patch.permute(0, 2, 1).reshape(len(b), -1)    # (N, C * kh^3), the conv weight's order
-        weight = torch.cat([self.qual.weight, self.rot.weight, self.width.weight]).reshape(6, -1)
-        bias = torch.cat([self.qual.bias, self.rot.bias, self.width.bias])
-        out = patch @ weight.T + bias
+        weight, bias = self.head_weights()
+        out = patch @ weight.reshape(len(weight), -1).T + bias
         return torch.sigmoid(out[:, 0]), fn.normalize(out[:, 1:5], dim=1), out[:, 5]
 
 
