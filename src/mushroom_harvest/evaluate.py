@@ -5,8 +5,10 @@ with a live status line and its run folder (``run_harvest``), many generated bed
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 import time
 from importlib import resources
 from pathlib import Path
@@ -26,10 +28,11 @@ def demo_scene() -> Scene:
 
 def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, video: bool, workers: int | None,
                 label: str = "harvest", resume: bool = False, rerun: Path | None = None,
-                executor: str = "sim") -> dict[str, Any]:
+                executor: str = "sim", live: bool = True) -> dict[str, Any]:
     """The loop with a live status line; writes summary.json and report.html into ``out`` after every
     pick, harvest.mp4 at the end. ``resume``: continue the run recorded in ``out`` (``scene`` and
-    ``cfg`` are then the record's, and None is fine). ``rerun``: also a Rerun recording there."""
+    ``cfg`` are then the record's, and None is fine). ``rerun``: also a Rerun recording there.
+    ``live`` off: no status line and no log (a bed run beside others, whose driver reports it)."""
     from rich.console import Console
 
     from .files import write_atomic
@@ -39,8 +42,10 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
     out.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True, log_path=False)
     t0 = time.perf_counter()
-    with console.status(f"[bold]{label}: starting") as status:
+    with console.status(f"[bold]{label}: starting") if live else contextlib.nullcontext() as status:
         def note(msg: str) -> None:
+            if status is None:
+                return
             status.update(f"[bold]{label}[/bold] ({time.perf_counter() - t0:.0f} s): {msg}")
             if msg.endswith(("harvested", "not detached", "lost", "exported")) or "unreachable" in msg:
                 console.log(msg)
@@ -68,43 +73,85 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
 
 def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool = False, min_mushrooms: int = 5,
                   max_mushrooms: int = 12, workers: int | None = None,
-                  echo: Any = None) -> dict[str, Any]:
+                  echo: Any = None, bed_workers: int | None = None, ray: str | None = None) -> dict[str, Any]:
     """Harvest ``beds`` generated beds (bed b: seed ``seed * 1000 + b``, true parameters perturbed with
-    the same seed); write each bed's run folder, ``eval.json`` and ``eval.png`` under ``root``."""
+    the same seed); write each bed's run folder, ``eval.json`` and ``eval.png`` under ``root``.
+
+    Each bed is one task (``bed_task``, ``parallel.run_tasks``): one after the other here (the
+    default), in ``bed_workers`` local processes, or one Ray task per bed with ``ray`` (``auto``,
+    ``local`` or a cluster address; a private local cluster gets ``bed_workers`` CPUs, default
+    one per core). ``workers`` is the rollout workers of each bed's planner (None: ``mppi.workers``
+    for beds one after the other, 1 when beds run in parallel, so that the CPUs are not
+    oversubscribed; Open3D's threads are then 1 as well, ``threads.open3d_threads``).
+
+    Each task writes its bed's folder ``root/bed_XXX`` itself: on a Ray cluster of several
+    machines ``root`` must be on a filesystem they all share, at the same path. The beds'
+    summaries come back here and are aggregated in bed order, so which bed finishes first never
+    changes ``eval.json`` and ``eval.png``, written here. ``echo(summary, folder)``: each bed as
+    it finishes (``summary["bed"]`` its index)."""
     import numpy as np
 
-    from .provenance import RUN_FILE, run_record, write_run_json
+    from .parallel import check_ray, run_tasks
     from .report.harvest import plot_eval, write_json
 
+    ray = check_ray(ray)
+    parallel = ray is not None or (bed_workers or 1) > 1
     rng = np.random.default_rng(seed)
-    per_bed = []
-    for b in range(beds):
-        n = 1 if singles else int(rng.integers(min_mushrooms, max_mushrooms + 1))
-        bed_seed = seed * 1000 + b
-        scene = generate_bed(n, bed_seed, cluster_probability=0.0) if singles else generate_bed(n, bed_seed)
-        folder = root / f"bed_{b:03d}"
-        folder.mkdir(parents=True, exist_ok=True)
-        scene.save(folder / "bed.yaml")
-        t0, status = time.perf_counter(), "failed"
-        try:
-            summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}")
-            status = "completed"
-        except KeyboardInterrupt:
-            status = "stopped"
-            raise
-        finally:
-            write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles},
-                                                         time.perf_counter() - t0, status))
-        summary["bed"] = b
-        per_bed.append(summary)
+    sizes = [1 if singles else int(rng.integers(min_mushrooms, max_mushrooms + 1)) for _ in range(beds)]
+    where = Path(root).absolute() if parallel else Path(root)   # a task's working folder need not be this one's
+    per_bed_workers = workers if workers is not None or not parallel else 1
+    argv = list(sys.argv)
+    threads = 1 if parallel else None   # Open3D's too: one CPU per bed (and the same scan every time: threads.py)
+    jobs = [(cfg, b, beds, n, seed * 1000 + b, singles, where / f"bed_{b:03d}", per_bed_workers, not parallel, argv,
+             threads) for b, n in enumerate(sizes)]
+    cpus = bed_workers or ((os.cpu_count() or 1) if ray is not None else 1)
+    per_bed: list[dict[str, Any] | None] = [None] * beds
+    for b, summary in run_tasks(bed_task, jobs, workers=cpus, ray=ray):
+        per_bed[b] = summary
         if echo is not None:
-            echo(summary, folder)
-    agg = aggregate(per_bed)
+            echo(summary, root / f"bed_{b:03d}")
+    done = [s for s in per_bed if s is not None]   # every bed (one that failed raised)
+    agg = aggregate(done)
     agg.update({"beds": beds, "seed": seed, "singles": singles, "samples": cfg.mppi.samples,
                 "horizon": cfg.mppi.horizon, "detector": cfg.harvest.detector, "engine": cfg.mppi.engine})
     write_json(root / "eval.json", agg)
-    plot_eval(per_bed, root / "eval.png")
+    plot_eval(done, root / "eval.png")
     return agg
+
+
+def bed_task(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, folder: Path,
+             workers: int | None, live: bool = True, argv: list[str] | None = None,
+             threads: int | None = None) -> dict[str, Any]:
+    """One bed of ``evaluate_beds`` (a task: this process, a local process or a Ray worker): generate
+    bed ``b`` of ``n`` mushrooms from ``bed_seed``, harvest it into ``folder`` (its bed.yaml, the
+    run's files and its run.json, written here) and return its summary with ``summary["bed"] = b``.
+    ``live``: the run's status line; ``argv``: the command line the run.json records (the driver's,
+    not a worker's); ``threads``: at most that many for Open3D (None: all cores)."""
+    from .threads import open3d_threads
+
+    with open3d_threads(threads):
+        return _bed(cfg, b, beds, n, bed_seed, singles, folder, workers, live, argv)
+
+
+def _bed(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, folder: Path,
+         workers: int | None, live: bool, argv: list[str] | None) -> dict[str, Any]:
+    from .provenance import RUN_FILE, run_record, write_run_json
+
+    scene = generate_bed(n, bed_seed, cluster_probability=0.0) if singles else generate_bed(n, bed_seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    scene.save(folder / "bed.yaml")
+    t0, status = time.perf_counter(), "failed"
+    try:
+        summary = run_harvest(scene, cfg, folder, bed_seed, False, workers, label=f"bed {b + 1}/{beds}", live=live)
+        status = "completed"
+    except KeyboardInterrupt:
+        status = "stopped"
+        raise
+    finally:
+        write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles},
+                                                     time.perf_counter() - t0, status, argv=argv))
+    summary["bed"] = b
+    return summary
 
 
 def aggregate(per_bed: list[dict[str, Any]]) -> dict[str, Any]:

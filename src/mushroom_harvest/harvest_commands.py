@@ -136,16 +136,38 @@ def _rrd(path: str | None) -> Path | None:
 @click.option("--singles/--clusters", default=False, help="one mushroom per bed instead of clustered beds of 5-12")
 @common
 @click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--bed-workers", type=click.IntRange(1, 4096), default=None,
+              help="beds harvested at once in local processes (default 1); with --ray: the CPUs of a private "
+                   "local Ray cluster (default: one per core). Beds run in parallel plan with 1 rollout worker "
+                   "each unless --workers says otherwise")
+@click.option("--ray", "ray_address", metavar="auto|local|ADDRESS", default=None,
+              help="one Ray task per bed: auto = the Ray cluster this machine belongs to, or a private local one; "
+                   "local = always a private one; ADDRESS = that cluster (host:port or ray://host:port), whose "
+                   "nodes need this package installed and --out on a filesystem they all share (each task "
+                   "writes its bed's folder; eval.json is written here)")
 def eval_cmd(beds: int, min_mushrooms: int, max_mushrooms: int, singles: bool, seed: int, samples: int | None,
              detector: str | None, workers: int | None, config_path: str | None, engine: str | None,
-             out: str) -> None:
-    """The harvesting loop over generated beds, aggregated (success, bruises, collateral, time split)."""
+             out: str, bed_workers: int | None = None, ray_address: str | None = None) -> None:
+    """The harvesting loop over generated beds, aggregated (success, bruises, collateral, time split).
+
+    Each bed is one task, run one after the other (the default), in --bed-workers local processes
+    or on Ray (--ray); the aggregate is the same whichever runs it."""
+    from .parallel import check_ray
+
     if min_mushrooms > max_mushrooms:
         raise ConfigError(f"--min-mushrooms {min_mushrooms} > --max-mushrooms {max_mushrooms}")
+    ray_address = check_ray(ray_address)
     cfg = configured(config_path, samples, detector, engine)
     STOP_HINT[:] = [f"the finished beds' run folders are in {out}/"]
-    agg = evaluate_beds(cfg, beds, seed, Path(out), singles, min_mushrooms, max_mushrooms, workers,
-                        lambda summary, folder: echo_summary(summary, str(folder)))
+    finished: list[int] = []
+
+    def echo(summary: dict[str, Any], folder: Path) -> None:
+        finished.append(summary["bed"])
+        click.echo(f"bed {summary['bed'] + 1}/{beds} done ({len(finished)}/{beds} finished): ", nl=False)
+        echo_summary(summary, str(folder))
+
+    agg = evaluate_beds(cfg, beds, seed, Path(out), singles, min_mushrooms, max_mushrooms, workers, echo,
+                        bed_workers=bed_workers, ray=ray_address)
     click.echo(f"{agg['mushrooms']} mushrooms on {beds} beds: success {agg['success_rate']:.1%}, harvested "
                f"{agg['harvest_rate']:.1%}, bruised {agg['bruise_rate']:.1%}, collateral {agg['collateral_rate']:.1%} "
                f"of neighbours; {agg['time_per_mushroom_s']['total']:.1f} s per mushroom; wrote {out}/eval.json, "

@@ -141,6 +141,13 @@ def widest_run_middle(success: np.ndarray) -> int | None:
 def label_scene(k: int, recipe: DataRecipe, seed: int, cfg: Config) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Make, scan and label scene ``k``: its arrays (the file's contents) and timings and counts.
     Pure in ``(k, recipe, seed, cfg)``: any process or cluster node makes the same arrays."""
+    from ..threads import open3d_threads
+
+    with open3d_threads(1):   # one CPU per scene task, and the same scan every time (threads.py)
+        return _label_scene(k, recipe, seed, cfg)
+
+
+def _label_scene(k: int, recipe: DataRecipe, seed: int, cfg: Config) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     from ..perception.perceive import scan_scene
 
     ss = np.random.SeedSequence([seed, k])

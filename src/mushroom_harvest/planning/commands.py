@@ -163,40 +163,70 @@ def sized_mushroom(cap_diameter_m: float) -> Scene:
               help="cap diameter of the mushroom (m); the rest scales with it")
 @click.option("--samples", type=int, default=None, help="MPPI samples K (default 60)")
 @click.option("--horizon", type=int, default=None, help="MPPI horizon T (default 20)")
-@click.option("--workers", type=int, default=None)
+@click.option("--workers", type=int, default=None,
+              help="rollout workers of each plan (default: config mppi.workers, 0 = one per core; 1 with --ray)")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None)
 @click.option("--engine", type=click.Choice(["mujoco", "pybullet"]), default=None,
               help="physics engine of the planner (default: config mppi.engine)")
 @click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--ray", "ray_address", metavar="auto|local|ADDRESS", default=None,
+              help="one Ray task per seed and case: auto = the Ray cluster this machine belongs to, or a private "
+                   "local one (one CPU per core); local = always a private one; ADDRESS = that cluster (host:port "
+                   "or ray://host:port), whose nodes need this package installed. The plans come back here, "
+                   "where every file is written")
 def abtest_cmd(seeds: int, cap_diameter: float, samples: int | None, horizon: int | None,
-               workers: int | None, config_path: str | None, engine: str | None, out: str) -> None:
-    """The paper's AB test: case A cap friction 1.0, case B 0.3, all else equal, over seeds."""
+               workers: int | None, config_path: str | None, engine: str | None, out: str,
+               ray_address: str | None = None) -> None:
+    """The paper's AB test: case A cap friction 1.0, case B 0.3, all else equal, over seeds.
+
+    Each (seed, case) is one plan: one after the other here, or one Ray task each with --ray (each
+    plan then with 1 rollout worker unless --workers says otherwise); the summary is the same."""
+    import os
+
+    from ..parallel import check_ray, run_tasks
     from ..report.plots import plot_abtest, write_plan
 
+    ray_address = check_ray(ray_address)
     if seeds < 1:
         raise ConfigError(f"--seeds = {seeds}: must be >= 1")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     scene, target = sized_mushroom(cap_diameter), 0
-    results: dict[str, list[PlanResult]] = {"A": [], "B": []}
+    live = ray_address is None
+    jobs, cases = [], []
     for seed in range(seeds):
         for case, mu in (("A", 1.0), ("B", 0.3)):
             cfg = _configured(config_path, mu, samples, horizon, engine)
-            bar, callback = _progress_bar(f"seed {seed} case {case} (mu {mu})")
-            frames = seed == 0 and cfg.mppi.engine == "pybullet"  # key frames for the Fig. 7-like figure
-            with bar:
-                r = plan_uprooting(scene, target, cfg, seed=seed,
-                                   workers=cfg.mppi.workers if workers is None else workers, progress=callback,
-                                   video_every=5 if frames else 0, camera=_camera(scene, target) if frames else None)
-            write_plan(r, out_dir / f"seed{seed}_{case}", video=False)
-            results[case].append(r)
-            click.echo(f"  seed {seed} case {case}: {r.motion or 'not detached'}, tilt "
-                       f"{r.tilt_at_detach_deg or 0:.1f} deg, peak grip {r.peak_grip_force_N:.2f} N")
-    summary = abtest_summary(results, results["A"][0].f_safe_N)
+            plan_workers = (cfg.mppi.workers if live else 1) if workers is None else workers
+            jobs.append((scene, target, cfg, seed, case, mu, plan_workers, live))
+            cases.append((seed, case))
+    results: dict[str, list[PlanResult | None]] = {"A": [None] * seeds, "B": [None] * seeds}
+    for i, r in run_tasks(abtest_task, jobs, workers=os.cpu_count() or 1, ray=ray_address):
+        seed, case = cases[i]
+        write_plan(r, out_dir / f"seed{seed}_{case}", video=False)
+        results[case][seed] = r
+        click.echo(f"  seed {seed} case {case}: {r.motion or 'not detached'}, tilt "
+                   f"{r.tilt_at_detach_deg or 0:.1f} deg, peak grip {r.peak_grip_force_N:.2f} N")
+    done = {case: [r for r in rs if r is not None] for case, rs in results.items()}   # every plan (a failed one raised)
+    summary = abtest_summary(done, done["A"][0].f_safe_N)
     summary["engine"] = cfg.mppi.engine
     summary["mushroom"] = scene.mushrooms[0].to_dict()
     summary["config"] = cfg.to_dict()   # case B's; case A's differs only in the cap friction
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot_abtest(results["A"][0], results["B"][0], out_dir / "fig7.png")
+    plot_abtest(done["A"][0], done["B"][0], out_dir / "fig7.png")
     click.echo(f"AB test: {summary['passed']}/{summary['of']} seeds as the paper (A pulls, B bends); "
                f"wrote {out}/summary.json and {out}/fig7.png")
+
+
+def abtest_task(scene: Scene, target: int, cfg: Config, seed: int, case: str, mu: float, workers: int,
+                live: bool = True) -> PlanResult:
+    """One plan of the AB test (a task: this process or a Ray worker): ``case`` with cap friction
+    ``mu`` (already in ``cfg``) and ``seed``; with key frames for the Fig. 7-like figure for seed 0
+    in PyBullet. ``live``: a progress bar (one plan at a time in this process)."""
+    frames = seed == 0 and cfg.mppi.engine == "pybullet"
+    opts: dict[str, Any] = {"video_every": 5 if frames else 0, "camera": _camera(scene, target) if frames else None}
+    if not live:
+        return plan_uprooting(scene, target, cfg, seed=seed, workers=workers, **opts)
+    bar, callback = _progress_bar(f"seed {seed} case {case} (mu {mu})")
+    with bar:
+        return plan_uprooting(scene, target, cfg, seed=seed, workers=workers, progress=callback, **opts)
