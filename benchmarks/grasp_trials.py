@@ -2,7 +2,11 @@
 grasp (``GraspTrialSim(local=...)``, JSON out), and how often the two give the same outcome.
 
     .venv/bin/python benchmarks/grasp_trials.py [--scenes 6] [--points 32] [--first-scene 90000]
-        [--out benchmarks/results/grasp_trials.json]
+        [--local-dt 0.002] [--near-m 0.03] [--out benchmarks/results/grasp_trials.json]
+
+The ablations behind the defaults (``benchmarks/results/grasp_trials_*.json``): ``--local-dt
+0.001`` (locality alone), ``--local-dt 0.001 --near-m 0.015`` (a shorter reach), ``--local-dt
+0.005`` (a coarser step).
 
 Scenes are made as ``grasp-data`` makes them (``data.label_scene``, seed 0, scene numbers from
 ``--first-scene`` so that they are not the shipped data's), labelled twice in this one process,
@@ -25,6 +29,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from mushroom_harvest.config import Config
+from mushroom_harvest.grasping import trial
 from mushroom_harvest.grasping.data import DataRecipe, label_scene
 from mushroom_harvest.grasping.trial import OUTCOMES
 
@@ -34,10 +39,13 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=6)
     ap.add_argument("--points", type=int, default=32)
     ap.add_argument("--first-scene", type=int, default=90_000)
-    ap.add_argument("--local-dt", type=float, default=0.001, help="the local trials' physics step (s)")
+    ap.add_argument("--local-dt", type=float, default=0.002, help="the local trials' physics step (s)")
+    ap.add_argument("--near-m", type=float, default=trial.NEAR_M,
+                    help="ablation: the local trials' reach (m; trial.NEAR_M, set for this run only)")
     ap.add_argument("--out", default="benchmarks/results/grasp_trials.json")
     args = ap.parse_args()
     cfg = Config()
+    trial.NEAR_M = args.near_m   # read by GraspTrialSim._approach at every trial
     base = DataRecipe(points=args.points)
     rows = []
     totals = {"whole": 0.0, "local": 0.0}
@@ -68,6 +76,7 @@ def main() -> None:
         "benchmark": "grasp_trials", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "host": platform.node(),
         "cpus": os.cpu_count(), "scenes": args.scenes, "points": args.points, "yaws": base.yaws,
         "local_dt_s": args.local_dt, "whole_dt_s": cfg.sim.physics_dt_s,
+        "near_m": args.near_m, "touch_m": trial.TOUCH_M,
         "trials": trials,
         "whole_bed": {"trials_s": round(totals["whole"], 2), "trials_per_s": round(trials / totals["whole"], 2)},
         "local": {"trials_s": round(totals["local"], 2), "trials_per_s": round(trials / totals["local"], 2)},
