@@ -11,6 +11,8 @@ do so by index, so the order never changes a result). ``fn`` must be a module-le
 - ``ray="auto"``: Ray. Connects to the cluster this machine already belongs to (``ray start``
   or ``RAY_ADDRESS``), and when there is none starts a private one on this machine with
   ``workers`` CPUs, shut down again at the end. ``ray="local"`` always starts the private one.
+  (Ray's ``auto`` finds any Ray instance running on this machine, including another command's
+  private one, whose end would end this run's tasks too: use ``local`` beside such a run.)
 - ``ray=ADDRESS`` (``host:6379`` or ``ray://host:10001``): that cluster. Every node needs this
   package installed in the same version (``pip install`` it there, as on this machine); tasks
   send their results back to the driver, which writes every file, so a cluster run writes the
