@@ -62,3 +62,14 @@ def test_grasp_data_command_checks_ray_and_trial_step(tmp_path: Path) -> None:
         # a ConfigError is what ``cli.main`` turns into one line and exit code 2 (test_cli.py)
         assert isinstance(res.exception, ConfigError), res.output
         assert words in str(res.exception)
+
+
+def test_a_tasks_own_error_comes_back_as_itself(ray_cluster: None) -> None:
+    """A ConfigError raised inside a Ray task reaches the caller as that one-line error, not Ray's
+    wrapper with the worker's traceback."""
+    from mushroom_harvest.parallel import run_tasks
+    from mushroom_harvest.scene import generate_bed
+
+    with pytest.raises(ConfigError) as exc:
+        list(run_tasks(generate_bed, [(-1, 0)], ray="auto"))
+    assert type(exc.value) is ConfigError and "\n" not in str(exc.value)

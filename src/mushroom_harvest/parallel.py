@@ -116,7 +116,14 @@ def _run_ray(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], address: s
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
-                    yield refs[ref], ray.get(ref)
+                    try:
+                        result = ray.get(ref)
+                    except ray.exceptions.RayTaskError as exc:   # the task's own error, not Ray's wrapper
+                        cause = getattr(exc, "cause", None)
+                        if isinstance(cause, Exception):
+                            raise cause from None
+                        raise
+                    yield refs[ref], result
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
