@@ -61,29 +61,39 @@ def scene_group() -> None:
 
 
 @scene_group.command("generate")
-@click.option("--n", "n", type=int, default=8, show_default=True, help="number of mushrooms")
+@click.option("--n", "n", type=int, default=8, show_default=True, help="number of harvest-size mushrooms")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--size", type=(float, float), default=(0.30, 0.30), show_default=True, help="bed size (m)")
 @click.option("--cluster-probability", type=click.FloatRange(0, 1), default=0.4, show_default=True,
               help="chance that a mushroom grows touching an earlier one")
+@click.option("--casing", type=click.Choice(["flat", "rough"]), default="flat", show_default=True,
+              help="flat casing, or rough: furrows and clumps of +-1-2 cm, some caps partly sunk (docs/beds.md)")
+@click.option("--pins", type=click.IntRange(0, None), default=0, show_default=True,
+              help="pins and small buttons (caps 5-30 mm) among the harvest-size caps")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="bed file (.yaml or .json)")
-def scene_generate(n: int, seed: int, size: tuple[float, float], cluster_probability: float, out: str) -> None:
-    """A seeded, realistic bed of harvest-size mushrooms."""
+def scene_generate(n: int, seed: int, size: tuple[float, float], cluster_probability: float, casing: str,
+                   pins: int, out: str) -> None:
+    """A seeded, realistic bed of harvest-size mushrooms (and pins, on a flat or rough casing)."""
     from .scene import generate_bed
 
-    scene = generate_bed(n, seed, size=size, cluster_probability=cluster_probability)
+    scene = generate_bed(n, seed, size=size, cluster_probability=cluster_probability, casing=casing, pins=pins)
     scene.save(out)
-    click.echo(f"wrote {out}: {len(scene.mushrooms)} mushrooms on a {size[0]} x {size[1]} m bed")
+    extra = (f" and {pins} pins" if pins else "") + (" (rough casing)" if casing == "rough" else "")
+    click.echo(f"wrote {out}: {n} mushrooms on a {size[0]} x {size[1]} m bed{extra}")
 
 
 @scene_group.command("check")
 @click.argument("path", type=click.Path(dir_okay=False))
 def scene_check(path: str) -> None:
-    """Validate a bed file."""
+    """Validate a bed file (on a rough casing: each mushroom on the surface, its cap clear of it)."""
     from .scene import load_scene
 
     scene = load_scene(path)
-    click.echo(f"{path}: ok, {len(scene.mushrooms)} mushrooms")
+    note = ""
+    if not scene.bed.casing.is_flat:
+        lo, hi = scene.bed.surface.grid().z_range
+        note = f", rough casing {lo * 1e3:+.1f} to {hi * 1e3:+.1f} mm"
+    click.echo(f"{path}: ok, {len(scene.mushrooms)} mushrooms{note}")
 
 
 # ----------------------------------------------------------------------------- simulation

@@ -62,7 +62,7 @@ from ..config import Config
 from ..hand import FINGER_JOINT_Z_M, HAND_HALF_EXTENTS
 from ..mushroom.geometry import cap_points
 from ..mushroom.model import RootStiffness, root_stiffness
-from ..scene import MushroomSpec, Scene
+from ..scene import Bed, MushroomSpec, Scene, stem_contact_gap_m
 
 CASING_THICKNESS_M = 0.02
 LINK_MASS_KG = 1e-4          # the shapeless chain links
@@ -119,7 +119,7 @@ class UprootModel:
         return d
 
 
-def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solref: list[float]
+def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solref: list[float], bed: Bed
               ) -> tuple[RootStiffness, np.ndarray, np.ndarray]:
     mat = m.material_config(cfg.mushroom)
     k = root_stiffness(m.stem_diameter, mat)
@@ -152,7 +152,7 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
         body.add_joint(name=f"root_{i}_j{j}", type=kind, axis=axis)
         parent = body
     stem = parent
-    gap = min(cfg.sim.stem_contact_gap_m, 0.5 * m.stem_height)
+    gap = stem_contact_gap_m(bed, m, cfg.sim.stem_contact_gap_m)  # as PyBullet's: clear of a rough casing too
     stem_len = m.stem_height - gap
     # touches the casing by MuJoCo's own collision (its broad phase prunes the far pairs); every
     # other contact of a mushroom is an explicit pair (``_contact_pairs``)
@@ -173,6 +173,46 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
         spec_mj.add_equality(name=f"root_{i}_hold{j}", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,
                              name1=f"root_{i}_j{j}", data=[0.0] * 12, solref=solref)
     return k, kp, rest
+
+
+def add_casing(s: mujoco.MjSpec, bed: Bed, cfg: Config, solref: list[float]) -> None:
+    """The casing geom ("casing"): a flat bed's a box whose top is ``casing_height``, a rough
+    bed's a height field (``_add_heightfield``); it collides with every geom of contype 1 (the
+    stems, caps and hand) with its own friction (priority 1) and softness ``solref``."""
+    casing = {"rgba": [0.36, 0.27, 0.2, 1.0], "contype": 0, "conaffinity": 1, "priority": 1, "solref": solref,
+              "friction": [cfg.sim.casing_friction * cfg.mushroom.cap_lateral_friction, 0.0, 0.0]}
+    if bed.casing.is_flat:
+        half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
+        s.worldbody.add_geom(name="casing", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
+                             pos=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0], **casing)
+    else:
+        _add_heightfield(s, bed, casing)
+
+
+def _add_heightfield(s: mujoco.MjSpec, bed: Bed, casing: dict) -> None:
+    """A rough casing as an hfield geom with the samples of ``bed.surface.grid()`` (PyBullet's too).
+
+    MuJoCo's hfield (``size = (radius_x, radius_y, elevation_z, base_z)``) spans
+    ``[-radius_x, radius_x] x [-radius_y, radius_y]`` about its geom, row ``r`` at
+    ``y = -radius_y + 2 radius_y r / (nrow - 1)``, column ``c`` likewise in x (row-major data: the
+    grid's x-fastest order), and normalises its data to [0, 1] on compiling: the surface is
+    ``geom z + data * elevation_z``, with a solid ``base_z`` thick below the geom's z. So the data
+    are the heights less their lowest, over their range, the geom sits at the lowest height and
+    ``elevation_z`` is the range. Between samples MuJoCo reads two triangles per cell (prisms),
+    as PyBullet does. It collides with the stems, caps and hand like the flat box (same
+    contype, conaffinity, priority, friction, solref). MuJoCo collides a convex geom with the
+    hfield's prisms (a cell's triangle down to the base), so a body smaller than a cell or two
+    that hits it fast can be pushed out through a prism's side: a 4 mm cube dropped 5 cm sank
+    4-12 mm at a 1 ms step (none at 5 ms, nor a 20 mm cube, nor in PyBullet); harvest-size caps
+    are ten cells across, and a standing pin never touches the casing (``stem_contact_gap_m``)."""
+    grid = bed.surface.grid()
+    lo, hi = grid.z_range
+    rx, ry = grid.half_extent_m
+    span = max(hi - lo, 1e-9)
+    s.add_hfield(name="casing_hfield", nrow=len(grid.y), ncol=len(grid.x), size=[rx, ry, span, CASING_THICKNESS_M],
+                 userdata=((grid.z - lo) / span).ravel().tolist())
+    s.worldbody.add_geom(name="casing", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="casing_hfield",
+                         pos=[0.0, 0.0, lo], **casing)
 
 
 def rollout_dt_s(cfg: Config) -> float:
@@ -246,13 +286,8 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     o.iterations = 50
     o.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     bed = scene.bed
-    half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
-    s.worldbody.add_geom(name="casing", type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
-                         pos=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0],
-                         rgba=[0.36, 0.27, 0.2, 1.0], contype=0, conaffinity=1, priority=1,
-                         friction=[cfg.sim.casing_friction * cfg.mushroom.cap_lateral_friction, 0.0, 0.0],
-                         solref=solref)
-    stiff = [_mushroom(s, m, cfg, i, solref) for i, m in enumerate(scene.mushrooms)]
+    add_casing(s, bed, cfg, solref)
+    stiff = [_mushroom(s, m, cfg, i, solref, bed) for i, m in enumerate(scene.mushrooms)]
 
     g = cfg.gripper
     pos, quat = hand_pose

@@ -54,12 +54,15 @@ class PerceptionResult:
         """The bed as this scan saw it: the cell's configured tray (its footprint) with the casing
         at the height of the fitted plane under the tray's centre, not at the configured height
         (which only aims the camera and bounds the fused region). The configured bed where the
-        scan found no casing plane."""
+        scan found no casing plane. Always a flat casing: the perception fits a plane, and the
+        cell's configured (or a bed file's true) relief must not reach the planner."""
         from dataclasses import replace
 
+        from ..casing import FLAT
+
         if self.casing is None or abs(self.casing.normal[2]) < 0.5:
-            return cell
-        return replace(cell, casing_height=float(-self.casing.offset / self.casing.normal[2]))
+            return replace(cell, casing=FLAT)
+        return replace(cell, casing_height=float(-self.casing.offset / self.casing.normal[2]), casing=FLAT)
 
 
 def perceive(camera: Camera, bed: Bed, cfg: PerceptionConfig, seed: int = 0, views: int | None = None,

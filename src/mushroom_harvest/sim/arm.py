@@ -72,6 +72,8 @@ class ArmModel:
 
     # -- the cell
     def _casing(self, bed: Bed) -> Body:
+        if not bed.casing.is_flat:  # a rough casing: the real world's height field
+            return self.world.heightfield(bed.surface.grid())
         half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, 0.01]
         col = self.world.collision_shape(shapeType=pybullet.GEOM_BOX, halfExtents=half)
         return self.world.multibody(baseMass=0.0, baseCollisionShapeIndex=col,

@@ -15,6 +15,7 @@ import pybullet
 import pybullet_utils.bullet_client as bc
 
 from .._native import quiet_native_output
+from ..casing import HeightGrid
 from ..config import SimConfig
 from ..pose import Pose
 
@@ -94,6 +95,23 @@ class World:
                                  visualFramePositions=list(offsets), rgbaColors=[list(rgba)] * n)
         return self.multibody(baseMass=0.0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
                               basePosition=list(position))
+
+    def heightfield(self, grid: HeightGrid, rgba: Sequence[float] | None = None) -> Body:
+        """A static height field through ``grid``'s samples (world heights). PyBullet's height field
+        (``btHeightfieldTerrainShape``) centres its samples on the body's origin: in x and y about
+        the grid's middle, in z about the middle of their lowest and highest value; the grid is
+        centred on the world origin, so the body sits at ``(0, 0, (lo + hi) / 2)``. Rows are x
+        (``numHeightfieldRows`` = len(x)), the data x fastest. Between samples the engine reads the
+        two triangles of each cell."""
+        lo, hi = grid.z_range
+        dx, dy = grid.spacing_m
+        col = self.collision_shape(shapeType=pybullet.GEOM_HEIGHTFIELD, meshScale=[dx, dy, 1.0],
+                                   heightfieldData=grid.z.ravel().tolist(), numHeightfieldRows=len(grid.x),
+                                   numHeightfieldColumns=len(grid.y))
+        body = self.multibody(baseMass=0.0, baseCollisionShapeIndex=col, basePosition=[0.0, 0.0, 0.5 * (lo + hi)])
+        if rgba is not None:
+            self.p.changeVisualShape(body.uid, -1, rgbaColor=list(rgba))
+        return body
 
     def fixed_constraint(self, parent: Body, parent_link: int, child: Body | None, child_link: int,
                          parent_frame: Pose, child_frame: Pose, max_force_N: float) -> Constraint:

@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from ..config import MushroomConfig, SimConfig
 from ..mushroom.geometry import cap_points
 from ..mushroom.model import RootSection, RootStiffness, root_stiffness
-from ..scene import MushroomSpec
+from ..scene import Bed, MushroomSpec, stem_contact_gap_m
 from .bullet import Body, Constraint, Pose, World
 from .transforms import angle_deg, z_axis
 
@@ -69,8 +69,10 @@ def _hull_mesh(points: np.ndarray) -> tuple[list[list[float]], list[int]]:
 class SimMushroom:
     """One mushroom in a World."""
 
-    def __init__(self, world: World, spec: MushroomSpec, material: MushroomConfig, sim_cfg: SimConfig) -> None:
+    def __init__(self, world: World, spec: MushroomSpec, material: MushroomConfig, sim_cfg: SimConfig,
+                 bed: Bed | None = None) -> None:
         self.world, self.spec, self.material = world, spec, material
+        self.bed = bed or Bed()
         self.section = RootSection(spec.stem_diameter)
         self.stiffness: RootStiffness = root_stiffness(spec.stem_diameter, material)
         self.props = spec.mass_properties(material)
@@ -88,7 +90,7 @@ class SimMushroom:
     # -- construction
     def _build(self, sim_cfg: SimConfig) -> Body:
         s, w = self.spec, self.world
-        gap = min(sim_cfg.stem_contact_gap_m, 0.5 * s.stem_height)
+        gap = stem_contact_gap_m(self.bed, s, sim_cfg.stem_contact_gap_m)  # clear of a rough casing too
         stem_len = s.stem_height - gap
         # A coarse hull for contacts (the finger-cap contact dominates the step: 4 x 16 points
         # cost ~55 us a step against ~85 us at 6 x 24), a fine one for the pictures.

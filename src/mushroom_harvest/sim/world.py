@@ -57,14 +57,20 @@ class BedSim:
         self.world = World(self.cfg.sim, gui=gui)
         self.casing = self._build_casing()
         self.mushrooms: list[SimMushroom] = [
-            SimMushroom(self.world, spec, spec.material_config(self.cfg.mushroom), self.cfg.sim)
+            SimMushroom(self.world, spec, spec.material_config(self.cfg.mushroom), self.cfg.sim, scene.bed)
             for spec in scene.mushrooms]
         self.failures: list[FailureRecord | None] = [None] * len(self.mushrooms)
         self.gripper: Gripper | None = None
         self._steps_per_control = max(1, round(self.cfg.sim.control_dt_s / self.cfg.sim.physics_dt_s))
 
     def _build_casing(self) -> Body:
+        """The casing: a flat bed's a box whose top is ``casing_height``; a rough bed's the height
+        field of ``bed.surface.grid()`` (the samples MuJoCo's model reads too)."""
         w, bed = self.world, self.scene.bed
+        if not bed.casing.is_flat:
+            body = w.heightfield(bed.surface.grid(), CASING_RGBA)
+            body.dynamics(-1, lateralFriction=self.cfg.sim.casing_friction)
+            return body
         half = [bed.size[0] / 2.0 + 0.05, bed.size[1] / 2.0 + 0.05, CASING_THICKNESS_M / 2.0]
         col = w.collision_shape(shapeType=pybullet.GEOM_BOX, halfExtents=half)
         vis = w.visual_shape(shapeType=pybullet.GEOM_BOX, halfExtents=half, rgbaColor=CASING_RGBA)
