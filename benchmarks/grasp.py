@@ -19,14 +19,17 @@ exceeding f_safe (10% solver tolerance).
   detection matched to it (none = a failure).
 
 The held-out seeds start at 50_000 (the training data draws its bed seeds from
-``SeedSequence([seed, k])``). Detectors: ``analytic``; ``vgn`` (the shipped checkpoint, VGN's
-threshold 0.9) and ``vgn_threshold_0.5``; with ``--weights`` (VGN's published ``vgn_conv.pth``,
-never copied into the project) ``vgn_published`` (VGN's conventions and post-processing,
-``vgn.VGN_CONVENTION``) and two ablations: ``vgn_published_naive`` (the key map only, this
-project's conventions: the TCP not moved to the finger tips, the voxel centre) and
-``vgn_published_voxel_centre`` (VGN's TCP, but the grasp at the voxel centre). Also measured:
-each network's forward pass on one 40^3 grid (median of 20 after a warm-up, torch's threads) and
-the whole ``detect`` call of each detector.
+``SeedSequence([seed, k])``). Detectors: ``analytic``; ``vgn`` (the shipped checkpoint, its
+post-processing ``VgnSettings()``: threshold 0.5, the mask 4 voxels into surfaces), and two
+ablations of it: ``vgn_threshold_0.9`` (VGN's threshold) and ``vgn_free_space_mask`` (VGN's mask,
+which keeps 6% of the data's successful TCPs: they lie inside the cap); with ``--weights`` (VGN's
+published ``vgn_conv.pth``, never copied into the project) ``vgn_published`` (VGN's conventions
+and post-processing, ``vgn.VGN_CONVENTION``) and two ablations: ``vgn_published_naive`` (the key
+map only, this project's conventions: the TCP not moved to the finger tips, the voxel centre;
+post-processing as first looked at, threshold 0.9 and VGN's mask) and
+``vgn_published_voxel_centre`` (VGN's TCP, but the grasp at the voxel centre). Also measured: each
+network's forward pass on one 40^3 grid (median of 20 after a warm-up, torch's threads) and the
+whole ``detect`` call of each detector.
 """
 
 from __future__ import annotations
@@ -79,22 +82,24 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=50_000)
     ap.add_argument("--checkpoint", default=None, help="this project's VGN checkpoint (default: the shipped one)")
     ap.add_argument("--weights", default=None, help="VGN's published weights (ethz-asl/vgn vgn_conv.pth)")
-    ap.add_argument("--low-threshold", type=float, default=0.5,
-                    help="the shipped VGN also run at this quality threshold (VGN's own: 0.9)")
+    ap.add_argument("--alt-threshold", type=float, default=0.9,
+                    help="the shipped network also at this threshold (VGN's own 0.9)")
     ap.add_argument("--out", default="benchmarks/results/grasp.json")
     args = ap.parse_args()
     cfg = Config()
     shipped = make_detector("vgn", args.checkpoint, cfg)
     assert isinstance(shipped, VgnDetector)
     detectors: dict[str, object] = {"analytic": make_detector("analytic", cfg=cfg), "vgn": shipped,
-                                    f"vgn_threshold_{args.low_threshold:g}":
-                                        replace(shipped, settings=VgnSettings(threshold=args.low_threshold))}
+                                    f"vgn_threshold_{args.alt_threshold:g}":
+                                        replace(shipped, settings=VgnSettings(threshold=args.alt_threshold)),
+                                    "vgn_free_space_mask": replace(shipped, settings=VgnSettings(inside_vox=0))}
     published = None
     if args.weights:
         published = make_detector("vgn", cfg=cfg, weights=args.weights)
         assert isinstance(published, VgnDetector) and published.convention == VGN_CONVENTION
         detectors["vgn_published"] = published
-        detectors["vgn_published_naive"] = replace(published, convention=PROJECT_CONVENTION, settings=VgnSettings())
+        detectors["vgn_published_naive"] = replace(published, convention=PROJECT_CONVENTION,   # as first looked at
+                                                   settings=VgnSettings(threshold=0.9, inside_vox=0))
         detectors["vgn_published_voxel_centre"] = replace(published, convention=replace(VGN_CONVENTION,
                                                                                         voxel_anchor=0.5))
     rows: list[dict[str, object]] = []

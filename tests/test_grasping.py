@@ -133,13 +133,17 @@ def test_process_masks_to_observed_free_space_and_width_limits() -> None:
     grid[:, :, 10:14] = 0.8                               # and observed free space above its surface
     qual = np.ones_like(grid)
     width = np.full_like(grid, 4.0)                       # 3 cm at 7.5 mm voxels
-    s = VgnSettings(sigma_vox=0.0)
+    s = VgnSettings.vgn(sigma_vox=0.0)                    # VGN's mask: free space only
     out = process(grid, qual, width, 0.0075, s)
     assert out[:, :, 10:14].min() == 1.0                  # free space near the surface
     assert out[:, :, 14:16].min() == 1.0                  # up to two voxels into the unknown
     assert out[:, :, 16:].max() == 0.0 and out[:, :, :10].max() == 0.0   # far unknown, inside
     narrow = process(grid, qual, np.full_like(grid, 1.0), 0.0075, s)      # 7.5 mm < 1 cm
     assert narrow.max() == 0.0
+    # this project's TCP lies between the pads, inside the cap: its mask reaches 4 voxels in
+    ours = process(grid, qual, width, 0.0075, VgnSettings(sigma_vox=0.0))
+    assert ours[:, :, 6:16].min() == 1.0
+    assert ours[:, :, :6].max() == 0.0 and ours[:, :, 16:].max() == 0.0
 
 
 def test_select_thresholds_and_suppresses_non_maxima() -> None:

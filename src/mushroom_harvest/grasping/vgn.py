@@ -106,20 +106,27 @@ VGN_CONVENTION = GraspConvention("ethz-asl/vgn", 0.0, VGN_FINGER_DEPTH_M, VGN_VO
 
 @dataclass(frozen=True)
 class VgnSettings:
-    """VGN's post-processing (defaults: VGN's values, plus this project's ``refine_vox``)."""
+    """VGN's post-processing for this project's network (``vgn()``: VGN's own, for its weights).
+
+    Where they differ from VGN's and why: ``threshold`` 0.5, not 0.9 (this network is trained
+    with each class weighted to half the loss, so 0.5 is where it rates success and failure
+    alike; its peaks on caps lie at 0.7-0.8, and VGN's 0.9 leaves no grasp on most beds);
+    ``refine_vox`` 1 (below); ``inside_vox`` 4 (``grasp_mask``: the TCP lies inside the cap)."""
 
     sigma_vox: float = 1.0
-    threshold: float = 0.9
+    threshold: float = 0.5
     nms_size: int = 4
     min_width_m: float = 0.01       # VGN: 1.33 voxels of 7.5 mm
     max_width_m: float = 0.07       # VGN: 9.33 voxels
     refine_vox: int = 1
     outside: str = "analytic"       # "analytic" | "skip"
+    inside_vox: int = 4             # the mask reaches this far into surfaces (0: VGN's free space only)
 
     @staticmethod
     def vgn(**changes: object) -> VgnSettings:
-        """VGN's own post-processing: the grasp at its voxel, no refinement."""
-        return replace(VgnSettings(refine_vox=0), **changes)  # type: ignore[arg-type]
+        """VGN's own post-processing: threshold 0.9, the grasp at its voxel (no refinement), VGN's
+        free-space mask."""
+        return replace(VgnSettings(threshold=0.9, refine_vox=0, inside_vox=0), **changes)  # type: ignore[arg-type]
 
 
 def predict(net: VgnNet, grid: np.ndarray, device: str = "cpu") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -138,11 +145,27 @@ def free_space_mask(grid: np.ndarray) -> np.ndarray:
     return ndimage.binary_dilation(outside, iterations=2, mask=~inside)
 
 
+def grasp_mask(grid: np.ndarray, inside_vox: int) -> np.ndarray:
+    """Where a grasp may be: VGN's free space near surfaces, and (``inside_vox`` > 0) the observed
+    voxels up to ``inside_vox`` steps into a surface from free space.
+
+    VGN's grasp point lies 5 cm behind the finger tips, outside the object, so VGN keeps free
+    space only. This project's grasp point is the TCP between the finger pads: inside the cap
+    (on its axis 15-18 mm below the apex), where the TSDF is "inside" (0 < value < 0.5). Of the
+    successes in the grasp data, VGN's mask keeps 6%; reaching 4 voxels (3 cm, the TSDF's
+    truncation) into surfaces keeps 95% (the rest lie in unobserved voxels)."""
+    mask = free_space_mask(grid)
+    if inside_vox > 0:
+        mask |= ndimage.binary_dilation(grid > 0.5, iterations=inside_vox, mask=grid > 1e-3)
+    return mask
+
+
 def process(grid: np.ndarray, qual: np.ndarray, width_vox: np.ndarray, voxel_m: float,
             s: VgnSettings) -> np.ndarray:
-    """VGN's ``process``: smoothed quality, masked to observed free space and width limits."""
+    """VGN's ``process``: smoothed quality, masked to where a grasp may be (``grasp_mask``) and
+    to the width limits."""
     qual = ndimage.gaussian_filter(qual, sigma=s.sigma_vox, mode="nearest")
-    qual = np.where(free_space_mask(grid), qual, 0.0)
+    qual = np.where(grasp_mask(grid, s.inside_vox), qual, 0.0)
     width_m = width_vox * voxel_m
     return np.where((width_m < s.min_width_m) | (width_m > s.max_width_m), 0.0, qual)
 
