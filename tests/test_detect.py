@@ -320,7 +320,7 @@ def test_cloud_round_trip_through_a_random_transform_in_millimetres(tmp_path: Pa
     assert sorted(p.name for p in out.iterdir()) == ["cloud.ply", "detections.json", "detections.png", "run.json",
                                                     "tsdf.json", "tsdf.npy"]
     dets = doc["mushrooms"]
-    assert all(set(d) == {"id", "apex", "axis", "cap_diameter", "score"} for d in dets)
+    assert all(set(d) == {"id", "apex", "axis", "cap_diameter", "score", "ready"} for d in dets)
     recall, apex, axis, diam = _in_input_frame_errors(dets, scene, t)
     assert recall == 1.0 and len(dets) == len(scene.mushrooms)
     assert np.median(apex) <= 2.0 and np.percentile(apex, 95) <= 5.0

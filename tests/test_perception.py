@@ -256,7 +256,7 @@ def test_scan_command_writes_the_files(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.iterdir()) == ["cloud.ply", "detections.json", "detections.png",
                                                     "metrics.json", "run.json", "tsdf.npy"]
     dets = json.loads((out / "detections.json").read_text())["mushrooms"]
-    assert dets and all(set(d) == {"apex", "axis", "cap_diameter", "score"} for d in dets)
+    assert dets and all(set(d) == {"apex", "axis", "cap_diameter", "score", "ready"} for d in dets)
     assert all(abs(np.linalg.norm(d["axis"]) - 1.0) < 1e-4 for d in dets)
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["times_s"]) == {"render", "icp", "fusion", "estimation"}

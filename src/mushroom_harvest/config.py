@@ -300,6 +300,8 @@ class NoiseConfig:
     edge_dropout: float = _field(0.6, "probability that a pixel at a discontinuity reads invalid", 0.0, 1.0,
                                  lo_open=False)
     missing_rate: float = _field(0.01, "probability that any other pixel reads invalid", 0.0, 1.0, lo_open=False)
+    color_sigma: float = _field(0.01, "std of the colour image's noise per pixel and channel, 0-1 scale (an 8-bit "
+                                      "sensor's read and shot noise: a few counts)", 0.0, 1.0, lo_open=False)
 
 
 @dataclass(frozen=True)
@@ -360,6 +362,13 @@ class EstimateConfig:
     fit_loss_m: float = _field(0.001, "scale of the robust (Cauchy) loss in the cap fit (m)", 0.0, 0.1)
     tilt_prior_deg: float = _field(10.0, "std of the weak prior on a cap's tilt in its fit; 0: none (deg)", 0.0,
                                    90.0, lo_open=False)
+    casing_cell_m: float = _field(0.005, "cell of the local casing surface heights are measured from on a rough "
+                                         "bed (perception/ground.py); 0: always the RANSAC plane (m)", 0.0, 0.1,
+                                  lo_open=False)
+    casing_slope: float = _field(1.0, "steepest casing slope (rise / run) the ground test passes; a cap's edge is "
+                                      "steeper (generated casings: 0.5-0.8)", 0.0, 10.0)
+    flat_casing_m: float = _field(0.004, "a local casing surface within this of the plane (1st-99th percentile) is "
+                                         "the plane: the bed is flat (m)", 0.0, 0.1, lo_open=False)
 
 
 @dataclass(frozen=True)
@@ -472,6 +481,11 @@ class HarvestConfig:
     rrt_time_s: float = _field(3.0, "time budget of one RRT-Connect query (s)", 0.0, 600.0)
     collision_margin_m: float = _field(0.005, "clearance the free-space motions keep from obstacles (m)", 0.0, 0.1,
                                        lo_open=False)
+    min_cap_diameter_m: float = _field(
+        0.032, "a detected cap is ready to pick (detections' ready: true) from this diameter on (m). A grower's rule: "
+               "pick a closed cap once it has the smallest size sold and leave the smaller to grow (a button left "
+               "doubles in size in about a day); 32 mm lies between the generated pins and small buttons (5-30 mm) and "
+               "the harvest-size caps (35-55 mm), 3 mm from each", 0.0, 0.2, lo_open=False)
     max_attempts: int = _field(2, "attempts at one mushroom before it is skipped", 0, 100)
     max_picks: int = _field(40, "attempt limit of the whole loop", 0, 10000)
     disturbed_mm: float = _field(2.0, "a neighbour whose apex moved more than this was disturbed (mm)", 0.0, 100.0)

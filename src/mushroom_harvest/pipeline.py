@@ -524,7 +524,7 @@ class HarvestLoop:
             t0 = time.perf_counter()
             self.camera.reseed(np.random.SeedSequence([self.seed, 11, k]))
             scan = perceive(self.camera, self.cell, self.cfg.perception, seed=self.seed * 1000 + k,
-                            views=self.cfg.perception.scan.views)
+                            views=self.cfg.perception.scan.views, ready_diameter_m=h.min_cap_diameter_m)
             if self.export:
                 self.first_scan = scan
         self.settle_verdicts(scan.detections)

@@ -3,10 +3,11 @@
 Each detection becomes a ``MushroomSpec`` with the detected apex, axis, cap diameter and cap
 height. What a depth camera cannot see under the cap comes from priors, stated here: the stem
 diameter is ``STEM_RATIO`` of the cap diameter (the middle of the generator's 0.30-0.38, clipped
-to 10-20 mm), the stem reaches from the casing plane along the detected axis up to the cap's
-underside, and the material is the configured (identified) one: no true parameter of the
-real world is read. The target's rotation about its own axis is set to the chosen grasp's yaw,
-so the planner's gripper closes across the cap the way the real one will.
+to 10-20 mm), the stem reaches from the casing (the perceived bed's: a plane, or on a rough bed
+the perceived surface, where the axis meets it) along the detected axis up to the cap's
+underside, and the material is the configured (identified) one: no true parameter of the real
+world is read. The target's rotation about its own axis is set to the chosen grasp's yaw, so the
+planner's gripper closes across the cap the way the real one will.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from .scene import Bed, MushroomSpec, Scene
 STEM_RATIO = 0.34
 STEM_DIAMETER_M = (0.010, 0.020)
 MIN_STEM_HEIGHT_M = 0.01
+ROOT_ROUNDS = 4        # fixed-point rounds that put a root on a rough perceived casing
 
 
 def orientation_with_yaw(axis: np.ndarray, yaw_rad: float) -> np.ndarray:
@@ -40,12 +42,19 @@ def hand_yaw(orientation: Sequence[float]) -> float:
 
 
 def spec_from_detection(index: int, apex: np.ndarray, axis: np.ndarray, cap_diameter: float, cap_height: float,
-                        casing_height: float, yaw_rad: float = 0.0) -> MushroomSpec:
+                        casing_height: float, yaw_rad: float = 0.0, bed: Bed | None = None) -> MushroomSpec:
+    """The spec of one detection; its root where the axis meets the casing: the plane
+    ``casing_height``, or ``bed``'s surface when it is not flat (a fixed point: the root's height
+    read where the last root stood, exact on a plane, a few rounds on the gentle slopes of a casing)."""
     axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
     if axis[2] < 0.3:
         raise ConfigError(f"detection {index}: its axis {np.round(axis, 3).tolist()} is too far from vertical "
                           "to stand on the casing")
     length = (float(apex[2]) - casing_height) / axis[2]       # casing plane to apex along the axis
+    if bed is not None and not bed.casing.is_flat:
+        for _ in range(ROOT_ROUNDS):
+            root = np.asarray(apex, dtype=float) - axis * length
+            length = (float(apex[2]) - float(bed.height_at(root[0], root[1]))) / axis[2]
     stem_height = max(length - cap_height, MIN_STEM_HEIGHT_M)
     base = np.asarray(apex) - axis * (stem_height + cap_height)
     stem = float(np.clip(STEM_RATIO * cap_diameter, *STEM_DIAMETER_M))
@@ -61,5 +70,6 @@ def scene_from_detections(detections: Sequence, bed: Bed, target_index: int | No
     specs = []
     for i, d in enumerate(detections):
         yaw = grasp_yaw_rad if i == target_index else 0.0
-        specs.append(spec_from_detection(i, d.apex, d.axis, d.cap_diameter, d.cap_height, bed.casing_height, yaw))
+        specs.append(spec_from_detection(i, d.apex, d.axis, d.cap_diameter, d.cap_height, bed.casing_height, yaw,
+                                         bed=bed))
     return Scene(bed=bed, mushrooms=tuple(specs))

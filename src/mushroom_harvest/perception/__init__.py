@@ -9,6 +9,8 @@ Stages (each a module, joined by small values):
 - ``fusion``: Open3D TSDF integration (a 40^3 grid of a 30 cm cube for VGN, a finer one for the
   point cloud) and point-cloud extraction;
 - ``estimate``: casing plane removal, instance separation, per-cap model fit (``Detection``);
+- ``ground``: the casing as a local surface where it is not a plane (rough beds); ``colour``: white
+  caps on dark casing as a cue, judged against the scan's own casing colours;
 - ``perceive``: the stage as a library (``perceive``, ``scan_scene``); ``metrics``: detections against
   ground truth; ``commands``: ``mushroom-harvest scan``;
 - ``inputs``, ``bedframe``, ``detect``: ``mushroom-harvest detect`` on a user's own point clouds and

@@ -25,7 +25,7 @@ caps interpolated from around them), and heights above the casing are then measu
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -71,8 +71,7 @@ def apply(t: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def transform_detection(d: Detection, t: np.ndarray) -> Detection:
     """A detection moved by the rigid transform ``t`` (apex moved, axis rotated)."""
-    return Detection(apply(t, d.apex[None])[0], t[:3, :3] @ d.axis, d.cap_diameter, d.cap_height, d.score,
-                     d.n_points)
+    return replace(d, apex=apply(t, d.apex[None])[0], axis=t[:3, :3] @ d.axis)
 
 
 def find_bed_frame(points: np.ndarray, threshold_m: float, min_height_m: float, seed: int = 0,

@@ -50,13 +50,16 @@ class DepthFrame:
     """One depth image and the pose it was taken from.
 
     ``pose`` is what the robot reports (forward kinematics, with its error); ``true_pose`` and
-    ``segmentation`` (body id per pixel, -1 background) exist only in simulation, for evaluation."""
+    ``segmentation`` (body id per pixel, -1 background) exist only in simulation, for evaluation.
+    ``color``: the RGB image registered to the depth (an RGB-D camera's aligned colour stream),
+    when the camera has one."""
 
     depth_m: np.ndarray              # (H, W) float32, 0 = no reading
     intrinsics: Intrinsics
     pose: np.ndarray                 # (4, 4) T_world_camera as known
     true_pose: np.ndarray | None = None
     segmentation: np.ndarray | None = None
+    color: np.ndarray | None = None  # (H, W, 3) uint8, pixel for pixel with depth_m
 
     def points_camera(self, stride: int = 1) -> np.ndarray:
         """Back-projected valid pixels in the camera frame, (N, 3)."""
@@ -157,6 +160,15 @@ def discontinuities(depth_m: np.ndarray, threshold_m: float) -> np.ndarray:
     return edge & valid
 
 
+def add_color_noise(rgb: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """A noisy copy of an RGB image (uint8): Gaussian noise of std ``sigma`` (0-1 scale) per pixel
+    and channel, a colour sensor's read and shot noise lumped together, rounded back to 8 bits."""
+    if sigma <= 0:
+        return rgb.copy()
+    noisy = rgb.astype(np.float64) + rng.standard_normal(rgb.shape) * (255.0 * sigma)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
 def add_depth_noise(depth_m: np.ndarray, fx_px: float, cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
     """A noisy copy of a clean depth image (0 = no reading stays 0).
 
@@ -183,8 +195,10 @@ def add_depth_noise(depth_m: np.ndarray, fx_px: float, cfg: NoiseConfig, rng: np
 class SimulatedDepthCamera(Camera):
     """A RealSense-class depth camera in the simulated "real world" (a ``BedSim`` or a ``World``).
 
-    Renders headless with PyBullet's TinyRenderer (no display, no GPU). ``seed`` drives the noise:
-    the same seed and the same capture sequence give the same frames."""
+    Renders headless with PyBullet's TinyRenderer (no display, no GPU), depth and the registered
+    colour image (the bed's colours, ``sim/appearance.py``, under the renderer's lighting). ``seed``
+    drives the noise: the same seed and the same capture sequence give the same frames. The
+    colour noise has a stream of its own, so the depth noise is what it was without colour."""
 
     def __init__(self, scene: BedSim | World, cfg: PerceptionConfig | None = None,
                  seed: int | np.random.SeedSequence = 0) -> None:
@@ -193,24 +207,32 @@ class SimulatedDepthCamera(Camera):
         self.intrinsics = Intrinsics.of(self.cfg.camera)
         c = self.cfg.camera
         self._projection = projection_matrix(self.intrinsics, c.near_m, c.far_m).T.flatten().tolist()
-        self.rng = np.random.default_rng(seed)
+        self.reseed(seed)
 
     def reseed(self, seed: int | np.random.SeedSequence) -> None:
-        """Start the noise stream again from ``seed`` (a harvest seeds each pass's scan on its own,
+        """Start the noise streams again from ``seed`` (a harvest seeds each pass's scan on its own,
         so that a resumed run scans as the uninterrupted one would have)."""
         self.rng = np.random.default_rng(seed)
+        ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+        self.color_rng = np.random.default_rng(np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, 0xC0)))
+
+    def _render(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c, k = self.cfg.camera, self.intrinsics
+        view = view_matrix(np.asarray(pose, dtype=float)).T.flatten().tolist()
+        rgb, buffer, seg = self.world.render(k.width, k.height, view, self._projection)
+        depth = depth_from_buffer(buffer, c.near_m, c.far_m)
+        depth[(depth < c.min_depth_m) | (depth > c.max_depth_m) | (seg < 0)] = 0.0
+        return depth, seg, rgb
 
     def render_clean(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free metric depth (0 outside the valid range) and the segmentation mask."""
-        c, k = self.cfg.camera, self.intrinsics
-        view = view_matrix(np.asarray(pose, dtype=float)).T.flatten().tolist()
-        _, buffer, seg = self.world.render(k.width, k.height, view, self._projection)
-        depth = depth_from_buffer(buffer, c.near_m, c.far_m)
-        depth[(depth < c.min_depth_m) | (depth > c.max_depth_m) | (seg < 0)] = 0.0
+        depth, seg, _ = self._render(pose)
         return depth, seg
 
     def capture(self, pose: np.ndarray) -> DepthFrame:
         pose = np.asarray(pose, dtype=float)
-        depth, seg = self.render_clean(pose)
+        depth, seg, rgb = self._render(pose)
         noisy = add_depth_noise(depth, self.intrinsics.fx, self.cfg.noise, self.rng)
-        return DepthFrame(noisy, self.intrinsics, pose, true_pose=pose.copy(), segmentation=seg)
+        color = add_color_noise(rgb, self.cfg.noise.color_sigma if self.cfg.noise.model != "none" else 0.0,
+                                self.color_rng)
+        return DepthFrame(noisy, self.intrinsics, pose, true_pose=pose.copy(), segmentation=seg, color=color)

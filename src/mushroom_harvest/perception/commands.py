@@ -25,7 +25,7 @@ from .perceive import STAGES, scan_scene, write_outputs
                    "and the bed file's mushrooms")
 def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_path: str | None, out: str,
              rerun_path: str | None = None) -> None:
-    """Scan a bed with the simulated depth camera, fuse (ICP + TSDF) and estimate every mushroom."""
+    """Scan a bed with the simulated RGB-D camera, fuse (ICP + TSDF) and estimate every mushroom."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -34,7 +34,8 @@ def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_
 
         check_rrd_path(rerun_path)
     scene = load_scene(scene_path)
-    cfg = load_config(config_path).perception
+    full = load_config(config_path)
+    cfg = full.perception
     if not noise:
         cfg = cfg.replace(noise={"model": "none"})
     console = Console(stderr=True, log_path=False)
@@ -46,11 +47,13 @@ def scan_cmd(scene_path: str, views: int | None, noise: bool, seed: int, config_
         def step(stage: str) -> None:
             bar.update(task, advance=1, description=labels[stage])
 
-        result = scan_scene(scene, cfg, seed=seed, views=views, progress=step)
+        result = scan_scene(scene, cfg, seed=seed, views=views, progress=step,
+                            ready_diameter_m=full.harvest.min_cap_diameter_m)
         metrics = write_outputs(result, scene, Path(out))
         bar.update(task, advance=1)
     times = "  ".join(f"{k} {v:.2f} s" for k, v in result.times_s.items())
-    click.echo(f"{len(result.detections)} mushrooms detected; {times}; total {result.total_s:.2f} s")
+    ready = sum(d.ready for d in result.detections)
+    click.echo(f"{len(result.detections)} mushrooms detected ({ready} ready); {times}; total {result.total_s:.2f} s")
     if metrics is not None:
         click.echo(f"recall {metrics['recall']:.3f}  precision {metrics['precision']:.3f}  "
                    f"apex error median {metrics['apex_error_mm']['median']} mm  "

@@ -3,10 +3,11 @@
 INPUT is a point-cloud file, a recording folder or a ROS bag; nothing is simulated.
 
 **Point cloud** (``.ply`` or ``.pcd``, with or without normals and colours, any frame, metres or
-millimetres: ``--units m|mm``). It is downsampled to one point per ``detect.voxel_m`` voxel
-(1.5 mm, the fine TSDF's voxel; Open3D ``voxel_down_sample``, which averages the points of a
-voxel), points with fewer than ``outlier_min_neighbours`` neighbours within ``outlier_radius_m``
-are dropped as outliers, and the rest goes to estimation.
+millimetres: ``--units m|mm``; colours are kept, a voxel's averaged, and used as a cue). It is
+downsampled to one point per ``detect.voxel_m`` voxel (1.5 mm, the fine TSDF's voxel; Open3D
+``voxel_down_sample``, which averages the points of a voxel), points with fewer than
+``outlier_min_neighbours`` neighbours within ``outlier_radius_m`` are dropped as outliers, and
+the rest goes to estimation.
 
 **Recording folder**: depth images with the camera's intrinsics and one pose per image::
 
@@ -46,14 +47,15 @@ one-line error listing the bag's topics.
 
 **All**: the casing plane (RANSAC) and the side the caps stand on are found from the data
 (``bedframe.py``), the points are moved into that bed frame (casing plane z = 0, z up), heights
-are measured from a polynomial casing surface (an uneven casing), and ``estimate.py`` finds every
-mushroom. VGN's 30 cm TSDF cube is placed over the *best region for grasping*: the position
-whose cube holds the most detections (by summed confidence) wholly inside it.
+are measured from a grid of casing heights (an uneven casing; where the casing leaves its band, a
+rough one, the local surface of ``ground.py``), and ``estimate.py`` finds every mushroom. VGN's
+30 cm TSDF cube is placed over the *best region for grasping*: the position whose cube holds the
+most detections (by summed confidence) wholly inside it.
 
 Outputs in DIR:
 
 - ``detections.json``: ``mushrooms`` (the input frame, in metres: the input's axes and origin,
-  a millimetre input's coordinates x 0.001), each ``{apex, axis, cap_diameter, score}`` as ``scan``
+  a millimetre input's coordinates x 0.001), each ``{apex, axis, cap_diameter, score, ready}`` as ``scan``
   writes them plus ``id``, its number in the picture; ``bed_frame`` with ``T_input_bed`` (4x4, metres,
   ``p_input = T_input_bed p_bed``) and the same detections in the bed frame; the casing plane in
   the input frame; what was done and what it cost (points read and used, voxel, times, peak memory);
@@ -171,19 +173,30 @@ def clean_cloud(points: np.ndarray, normals: np.ndarray | None, cfg: PerceptionC
     (fewer than ``outlier_min_neighbours`` points in the 3 x 3 x 3 cells of ``outlier_radius_m``
     around a point's own); returns the points, their normals (averaged, when given) and how many
     outliers were dropped."""
+    pts, nrm, _, n_out = clean_coloured_cloud(points, normals, None, cfg)
+    return pts, nrm, n_out
+
+
+def clean_coloured_cloud(points: np.ndarray, normals: np.ndarray | None, colors: np.ndarray | None,
+                         cfg: PerceptionConfig) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, int]:
+    """``clean_cloud`` keeping the colours too (a voxel's averaged, as its points)."""
     import open3d as o3d
 
     d = cfg.detect
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     if normals is not None:
         pc.normals = o3d.utility.Vector3dVector(normals)
+    if colors is not None:
+        pc.colors = o3d.utility.Vector3dVector(colors)
     pc = pc.voxel_down_sample(d.voxel_m)
     pts = np.asarray(pc.points, dtype=float)
     nrm = np.asarray(pc.normals, dtype=float) if pc.has_normals() else None
+    col = np.asarray(pc.colors, dtype=float) if pc.has_colors() else None
     if d.outlier_min_neighbours == 0 or not len(pts):
-        return pts, nrm, 0
+        return pts, nrm, col, 0
     keep = neighbour_counts(pts, max(d.outlier_radius_m, 2.0 * d.voxel_m)) >= d.outlier_min_neighbours
-    return pts[keep], None if nrm is None else nrm[keep], int(np.count_nonzero(~keep))
+    return (pts[keep], None if nrm is None else nrm[keep], None if col is None else col[keep],
+            int(np.count_nonzero(~keep)))
 
 
 NORMAL_VOXEL_M = 0.003     # normals are estimated on a cloud this coarse and handed to the points in it
@@ -238,18 +251,31 @@ def best_region(detections: Sequence[Detection], lo_xy: np.ndarray, hi_xy: np.nd
     return centre, [int(i) for i in np.flatnonzero(inside)]
 
 
-def _estimate(points_bed: np.ndarray, cfg: PerceptionConfig, seed: int) -> list[Detection]:
+def _estimate(points_bed: np.ndarray, cfg: PerceptionConfig, seed: int, colors: np.ndarray | None = None,
+              ready_diameter_m: float | None = None) -> list[Detection]:
+    """Estimation in the bed frame: heights from ``fit_casing_surface`` (a casing uneven by a few
+    mm), or where the casing leaves its band (``casing_band_m``: furrows and clumps of a rough bed)
+    from the local surface of ``ground.py``; colours, where the cloud has them, as a cue."""
     from .bedframe import fit_casing_surface
-    from .estimate import estimate_mushrooms
+    from .estimate import Plane, estimate_mushrooms, mark_ready
+    from .ground import LocalCasing, casing_and_colours
+    from .perceive import default_ready_diameter
 
-    casing = fit_casing_surface(points_bed, cfg.detect.casing_cell_m, cfg.detect.casing_band_m,
-                                cfg.estimate.plane_threshold_m, seed)
-    return estimate_mushrooms(points_bed, cfg.estimate, seed=seed, casing=casing)
+    plane = Plane(np.array([0.0, 0.0, 1.0]), 0.0)       # the bed frame's casing plane
+    local, like = casing_and_colours(points_bed, colors, plane, cfg.estimate)
+    if isinstance(local, LocalCasing) and max(abs(v) for v in local.span_m) > cfg.detect.casing_band_m:
+        casing = local
+    else:
+        casing = fit_casing_surface(points_bed, cfg.detect.casing_cell_m, cfg.detect.casing_band_m,
+                                    cfg.estimate.plane_threshold_m, seed)
+    dets = estimate_mushrooms(points_bed, cfg.estimate, seed=seed, casing=casing, cap_like=like)
+    return mark_ready(dets, default_ready_diameter() if ready_diameter_m is None else ready_diameter_m)
 
 
 def _finish(kind: str, frame: BedFrame, points_bed: np.ndarray, normals_bed: np.ndarray,
             detections: list[Detection], vgn_for: Callable[[np.ndarray], Any], cfg: PerceptionConfig,
-            clock: _Clock, n_read: int, n_outliers: int, frames: list[DepthFrame] | None = None) -> DetectResult:
+            clock: _Clock, n_read: int, n_outliers: int, frames: list[DepthFrame] | None = None,
+            colors: np.ndarray | None = None) -> DetectResult:
     from .bedframe import transform_detection
     from .fusion import Fusion, vgn_origin
 
@@ -259,7 +285,7 @@ def _finish(kind: str, frame: BedFrame, points_bed: np.ndarray, normals_bed: np.
     centre, members = best_region(detections, lo, hi, cfg.fusion.vgn_size_m)
     vgn = vgn_for(vgn_origin(Bed(), cfg.fusion, centre))
     clock.lap("tsdf")
-    fused = Fusion(points_bed, normals_bed, vgn)
+    fused = Fusion(points_bed, normals_bed, vgn, colors)
     to_input = [transform_detection(d, frame.T_input_bed) for d in detections]
     return DetectResult(kind, detections, to_input, frame, fused, n_read, len(points_bed), n_outliers, members,
                         frames or [], clock.times, clock.cpu)
@@ -268,15 +294,16 @@ def _finish(kind: str, frame: BedFrame, points_bed: np.ndarray, normals_bed: np.
 # ----------------------------------------------------------------------------- point clouds
 
 def detect_cloud(cloud: Cloud, cfg: PerceptionConfig | None = None, seed: int = 0, where: str = "input",
-                 progress: Callable[[str], None] | None = None, clock: _Clock | None = None) -> DetectResult:
-    """Detect mushrooms in a point cloud (metres, any frame)."""
+                 progress: Callable[[str], None] | None = None, clock: _Clock | None = None,
+                 ready_diameter_m: float | None = None) -> DetectResult:
+    """Detect mushrooms in a point cloud (metres, any frame); its colours, where it has them, are a cue."""
     from .bedframe import find_bed_frame
     from .fusion import vgn_from_points
     from .inputs import check_cloud
 
     cfg = cfg or PerceptionConfig()
     clock = clock or _Clock(progress)
-    points, normals, n_out = clean_cloud(cloud.points, cloud.normals, cfg)
+    points, normals, colors, n_out = clean_coloured_cloud(cloud.points, cloud.normals, cloud.colors, cfg)
     check_cloud(points, f"{where} (after the {1e3 * cfg.detect.voxel_m:g} mm voxel downsample and outlier removal)")
     clock.lap("downsample")
     frame = find_bed_frame(points, cfg.estimate.plane_threshold_m, cfg.estimate.min_height_m, seed,
@@ -285,12 +312,14 @@ def detect_cloud(cloud: Cloud, cfg: PerceptionConfig | None = None, seed: int = 
     keep = (bed_pts[:, 2] > -cfg.detect.max_height_m) & (bed_pts[:, 2] < cfg.detect.max_height_m)
     bed_pts = bed_pts[keep]
     bed_normals = None if normals is None else normals[keep] @ frame.T_bed_input[:3, :3].T
+    bed_colors = None if colors is None else colors[keep]
     clock.lap("bed frame")
-    detections = _estimate(bed_pts, cfg, seed)
+    detections = _estimate(bed_pts, cfg, seed, bed_colors, ready_diameter_m)
     clock.lap("estimation")
     bed_normals = oriented_normals(bed_pts, bed_normals, cfg.detect.voxel_m)
     return _finish("cloud", frame, bed_pts, bed_normals, detections,
-                   lambda origin: vgn_from_points(bed_pts, origin, cfg.fusion), cfg, clock, cloud.n_read, n_out)
+                   lambda origin: vgn_from_points(bed_pts, origin, cfg.fusion), cfg, clock, cloud.n_read, n_out,
+                   colors=bed_colors)
 
 
 # ----------------------------------------------------------------------------- recordings
@@ -333,7 +362,8 @@ def view_agreement(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bo
 
 
 def detect_recording(rec: Recording, cfg: PerceptionConfig | None = None, seed: int = 0,
-                     progress: Callable[[str], None] | None = None, clock: _Clock | None = None) -> DetectResult:
+                     progress: Callable[[str], None] | None = None, clock: _Clock | None = None,
+                     ready_diameter_m: float | None = None) -> DetectResult:
     """Detect mushrooms in a recording: bed frame from the frames, ICP, TSDF, estimation."""
     from .bedframe import find_bed_frame
     from .fusion import fuse, vgn_from_frames
@@ -377,7 +407,7 @@ def detect_recording(rec: Recording, cfg: PerceptionConfig | None = None, seed: 
         raise ConfigError(f"{where}: the fused surface has {len(fused.points)} points: the views do not overlap "
                           f"(fusion.min_views = {cfg.fusion.min_views})")
     clock.lap("fusion")
-    detections = _estimate(fused.points, cfg, seed)
+    detections = _estimate(fused.points, cfg, seed, fused.colors, ready_diameter_m)
     clock.lap("estimation")
     n_pixels = int(sum(int(np.count_nonzero(f.depth_m > 0)) for f in frames))
     refined_frames = [replace(f, pose=p) for f, p in zip(bed_frames, refined, strict=True)]
@@ -388,7 +418,8 @@ def detect_recording(rec: Recording, cfg: PerceptionConfig | None = None, seed: 
 
 def detect(path: str | Path, units: str = "m", cfg: PerceptionConfig | None = None, seed: int = 0,
            progress: Callable[[str], None] | None = None, topic: str | None = None, info_topic: str | None = None,
-           tf_topic: str | None = None, max_frames: int | None = None) -> DetectResult:
+           tf_topic: str | None = None, max_frames: int | None = None,
+           ready_diameter_m: float | None = None) -> DetectResult:
     """Read INPUT (a .ply/.pcd cloud, a recording folder or a ROS bag) and detect every mushroom.
     ``topic``, ``info_topic``, ``tf_topic`` (default /tf) and ``max_frames`` (default
     ``rosbag.MAX_FRAMES``; 0 = all) choose what a bag gives (``rosbag.py``)."""
@@ -402,8 +433,9 @@ def detect(path: str | Path, units: str = "m", cfg: PerceptionConfig | None = No
         data, name = read_bag(path, units, topic, info_topic, tf_topic, frames)
         clock.lap("read")
         if isinstance(data, Cloud):
-            return detect_cloud(data, cfg, seed, where=f"{path} {name}", clock=clock)
-        return detect_recording(data, cfg, seed, clock=clock)
+            return detect_cloud(data, cfg, seed, where=f"{path} {name}", clock=clock,
+                                ready_diameter_m=ready_diameter_m)
+        return detect_recording(data, cfg, seed, clock=clock, ready_diameter_m=ready_diameter_m)
     given = [opt for opt, v in (("--topic", topic), ("--info-topic", info_topic), ("--tf-topic", tf_topic),
                                 ("--max-frames", max_frames)) if v is not None]
     if given:
@@ -412,12 +444,12 @@ def detect(path: str | Path, units: str = "m", cfg: PerceptionConfig | None = No
     if path.is_dir():
         rec = read_recording(path, units)
         clock.lap("read")
-        return detect_recording(rec, cfg, seed, clock=clock)
+        return detect_recording(rec, cfg, seed, clock=clock, ready_diameter_m=ready_diameter_m)
     if not path.exists():
         raise ConfigError(f"{path}: no such file or folder")
     cloud = read_cloud(path, units)
     clock.lap("read")
-    return detect_cloud(cloud, cfg, seed, where=str(path), clock=clock)
+    return detect_cloud(cloud, cfg, seed, where=str(path), clock=clock, ready_diameter_m=ready_diameter_m)
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -479,9 +511,7 @@ def write_detect_outputs(result: DetectResult, out: Path, source: str, units: st
         "processing": processing,
     }
     dump_json(out / "detections.json", doc)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(result.fusion.points))
-    pc.normals = o3d.utility.Vector3dVector(result.fusion.normals)
-    o3d.io.write_point_cloud(str(out / "cloud.ply"), pc)
+    o3d.io.write_point_cloud(str(out / "cloud.ply"), result.fusion.point_cloud())
     vgn = result.fusion.vgn
     vgn.save(str(out / "tsdf.npy"))
     dump_json(out / "tsdf.json", {"frame": "bed", "origin_m": [round(float(v), 6) for v in vgn.origin],
@@ -546,7 +576,8 @@ def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, tru
         from ..report.recording import check_rrd_path
 
         check_rrd_path(rerun_path)
-    cfg = load_config(config_path).perception
+    full = load_config(config_path)
+    cfg = full.perception
     if voxel_m is not None:
         cfg = cfg.replace(detect={"voxel_m": voxel_m})
     truth = load_scene(truth_path) if truth_path else None
@@ -554,7 +585,7 @@ def detect_cmd(input_path: str, out: str, units: str, voxel_m: float | None, tru
     if t_truth is not None and truth is None:
         raise ConfigError("--truth-transform needs --truth")
     result = detect(input_path, units, cfg, seed, topic=topic, info_topic=info_topic, tf_topic=tf_topic,
-                    max_frames=max_frames)
+                    max_frames=max_frames, ready_diameter_m=full.harvest.min_cap_diameter_m)
     metrics = write_detect_outputs(result, Path(out), str(input_path), units, cfg, truth, t_truth, plot=not no_plot)
     times = "  ".join(f"{k} {v:.2f} s" for k, v in result.times_s.items())
     click.echo(f"{len(result.detections)} mushrooms detected in {result.kind} {input_path} "

@@ -4,11 +4,16 @@ No learned model: geometry does it.
 
 1. Casing plane: RANSAC (Open3D ``segment_plane``), refined by least squares on its inliers;
    points lower than ``min_height_m`` above it are dropped (casing, the visible foot of stems).
+   Where the casing is not a plane, heights are measured from the local casing surface instead
+   (``ground.py``; the map of step 2 then holds heights above the plane, which it does not tilt).
 2. Instances: a top-down height map of what is left, smoothed; every cap top is a local maximum
    (at least ``peak_radius_m`` from a higher one); a marker watershed by immersion on the height
    map grows one region per top, so touching caps split along the
    valley between their domes; a region whose top rises less than ``peak_prominence_m`` above the
    lowest point on the line to an adjacent region's top is merged into it (noise bumps on one cap).
+   A small cap beside a taller one, whose rim is nearer its top than ``peak_radius_m``, gets a top
+   of its own where a step (``CLIFF_M``) cuts its dome off, and tops across such a step are never
+   merged.
 3. Per cap: a robust least-squares fit of the project's cap shape (``mushroom/geometry.py``: a
    spherical dome on a vertical margin band) to the region's points, parameters apex (3), axis tilt
    (2), cap radius and height ratio, started from a sphere through the points round the region's
@@ -23,13 +28,16 @@ No learned model: geometry does it.
    cap shape allowed is retried from a narrower, upright start (its margin had grown down onto
    what lies under a too-wide rim).
 4. Confidence: the share of the region's points on the fitted surface times a plausibility factor
-   of the fitted shape (diameter, height ratio, rim above the casing, enough points).
+   of the fitted shape (diameter, height ratio, rim above the casing, enough points, its disc seen
+   from above covered by data). With colours (``colour.py``), a fit whose points are mostly not
+   cap-coloured is casing and dropped; on a local casing, cap-coloured points down to
+   ``LOW_CAP_M`` join the refits and vouch for a rim hidden in the casing.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -56,11 +64,22 @@ RADIUS_SLACK = 1.2    # a fitted cap radius is at most this times the radius of 
 RETRY_SHRINK = 0.9    # a fit pinned at the deepest cap is retried from this share of its radius
 RATIO_EDGE = 0.02     # a height ratio this near its bound scores less, down to 0 at the bound
 RIM_SLACK_M = 0.001   # and at most this beyond the 99th percentile of its points' distance from its axis (m)
+CLIFF_M = 0.005       # a step this high between neighbouring height-map cells is a cap's edge; a dome's
+                      # own slope near its rim rises 2-4 mm per 1 mm cell (m)
+TOP_CELLS = 3         # a shadowed top is the highest cell within this many cells
+CAP_COLOUR_SHARE = 0.5  # a fit needs more than this share of its points cap-coloured, where there are colours
+LOW_CAP_M = 0.004     # on a rough casing, cap-coloured points this high above it are foreground (m)
+COVER_CELL_M = 0.003  # cells of the coverage test: two voxels of the fused cloud, so a seen surface fills each (m)
+COVER_RADIUS = 0.9    # the coverage test looks at this share of a fitted cap's radius (its rim may hide)
+COVER = (0.6, 0.8)    # a fit whose disc the data cover this little scores 0, this much or more in full
+RIM_FULL_M = 0.01     # a cap's rim this high above the casing is fully plausible (m)
+SINK_RING_M = 0.015   # a sunk cap's rim is judged against the casing this far beyond it (scene.SINK_RING_M)
 
 
 @dataclass(frozen=True)
 class Detection:
-    """One mushroom as perception sees it (world frame, metres)."""
+    """One mushroom as perception sees it (world frame, metres). ``ready``: its cap is big enough
+    to pick (``harvest.min_cap_diameter_m``, set by ``mark_ready``); a pin or button is not."""
 
     apex: np.ndarray          # (3,) top of the cap on its axis
     axis: np.ndarray          # (3,) unit stem axis, pointing up
@@ -68,11 +87,18 @@ class Detection:
     cap_height: float
     score: float              # confidence in [0, 1]
     n_points: int
+    ready: bool = False
 
     def to_dict(self) -> dict[str, object]:
         return {"apex": [round(float(v), 6) for v in self.apex], "axis": [round(float(v), 6) for v in self.axis],
                 "cap_diameter": round(float(self.cap_diameter), 6), "cap_height": round(float(self.cap_height), 6),
-                "score": round(float(self.score), 4)}
+                "score": round(float(self.score), 4), "ready": bool(self.ready)}
+
+
+def mark_ready(detections: list[Detection], min_cap_diameter_m: float) -> list[Detection]:
+    """The detections with ``ready`` set: cap diameter at least ``min_cap_diameter_m`` (the
+    grower's rule, ``harvest.min_cap_diameter_m``)."""
+    return [replace(d, ready=bool(d.cap_diameter >= min_cap_diameter_m)) for d in detections]
 
 
 @dataclass(frozen=True)
@@ -144,13 +170,49 @@ def split_instances(hmap: HeightMap, cfg: EstimateConfig) -> tuple[np.ndarray, n
     smooth = ndimage.gaussian_filter(h, sigma=1.5e-3 / hmap.cell_m)
     radius = max(1, round(cfg.peak_radius_m / hmap.cell_m))
     peaks = (smooth == ndimage.maximum_filter(smooth, footprint=_disk(radius))) & occupied
+    patches = surface_patches(h, occupied, CLIFF_M)
+    peaks |= _shadowed_tops(smooth, patches, peaks, radius)
     markers, k = ndimage.label(peaks)
     if k == 0:
         return np.zeros(h.shape, dtype=np.int32), np.zeros((0, 2))
     labels = _flood(smooth, markers.astype(np.int32), occupied, FLOOD_STEP_M)
     tops = np.asarray(ndimage.center_of_mass(peaks, markers, index=np.arange(1, k + 1))).reshape(-1, 2)
-    labels, tops = _merge_low_saddles(labels, tops, smooth, h, cfg.peak_prominence_m)
+    labels, tops = _merge_low_saddles(labels, tops, smooth, h, cfg.peak_prominence_m, patches)
     return labels, hmap.origin + (tops[:, ::-1] + 0.5) * hmap.cell_m
+
+
+def surface_patches(height: np.ndarray, occupied: np.ndarray, cliff_m: float) -> np.ndarray:
+    """Connected pieces of the height map between its cliffs (0: none): cells with a neighbour
+    (3 x 3) higher or lower by more than ``cliff_m``, or outside ``occupied``, are left out, and
+    the rest labelled 8-connected. A cap's dome is one piece, cut off at its rim by the step
+    down to the casing or to a lower neighbour it overhangs."""
+    low = ndimage.minimum_filter(height, size=3)
+    high = ndimage.maximum_filter(height, size=3)
+    smooth_cells = occupied & (high - height <= cliff_m) & (height - low <= cliff_m)
+    labels, _ = ndimage.label(smooth_cells, structure=np.ones((3, 3)))
+    return labels
+
+
+def _shadowed_tops(smooth: np.ndarray, patches: np.ndarray, peaks: np.ndarray, radius: int) -> np.ndarray:
+    """Tops the ``peak_radius_m`` rule misses: a small cap (a button) beside a taller one has a
+    higher cell within the radius, the taller cap's rim, though it is a dome of its own (a piece of
+    its own between cliffs, ``surface_patches``). Such a top is the highest cell within the
+    radius *of its own piece* and within ``TOP_CELLS`` of any cell at all (which keeps out a
+    rim's highest cell, next to its dome's higher ones)."""
+    out = np.zeros_like(peaks)
+    local = smooth == ndimage.maximum_filter(smooth, size=2 * TOP_CELLS + 1)
+    disk = _disk(radius)
+    for lab, where in enumerate(ndimage.find_objects(patches), start=1):
+        if where is None:
+            continue
+        box = tuple(slice(max(w.start - radius, 0), w.stop + radius) for w in where)
+        mine = patches[box] == lab
+        if peaks[box][mine].any():
+            continue
+        h = np.where(mine, smooth[box], -np.inf)
+        top = mine & (h == ndimage.maximum_filter(h, footprint=disk)) & local[box]
+        out[box] |= top
+    return out
 
 
 def _flood(height: np.ndarray, markers: np.ndarray, mask: np.ndarray, step_m: float) -> np.ndarray:
@@ -185,7 +247,7 @@ def _adjacent_pairs(labels: np.ndarray) -> set[tuple[int, int]]:
 
 
 def _merge_low_saddles(labels: np.ndarray, tops: np.ndarray, smooth: np.ndarray, raw: np.ndarray,
-                       prominence_m: float) -> tuple[np.ndarray, np.ndarray]:
+                       prominence_m: float, patches: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Merge a region into an adjacent one when its top (``tops[i - 1]``, the cell of region i's
     peak) is less than ``prominence_m`` above the lowest raw height on the straight line between
     the two tops; repeat until none is.
@@ -193,7 +255,9 @@ def _merge_low_saddles(labels: np.ndarray, tops: np.ndarray, smooth: np.ndarray,
     Between two caps that line crosses the valley at their rims (a drop of most of the dome
     height, 10-20 mm); between two bumps of one cap it stays on the dome. The line is used rather
     than the watershed boundary because next to a taller cap the boundary runs along that cap's
-    vertical margin, where the smoothed height of the lower side is lifted toward the band."""
+    vertical margin, where the smoothed height of the lower side is lifted toward the band.
+    Two tops on different pieces between cliffs (``patches``) are never merged: a button under a
+    taller cap's rim meets it at a step, however little its top rises over the line's lowest cell."""
     tops = np.rint(tops).astype(int)
     while True:
         k = int(labels.max())
@@ -202,6 +266,10 @@ def _merge_low_saddles(labels: np.ndarray, tops: np.ndarray, smooth: np.ndarray,
         top_h = smooth[tops[:, 0], tops[:, 1]]
         best: tuple[float, int, int] | None = None
         for i, j in _adjacent_pairs(labels):
+            if patches is not None:
+                pi, pj = patches[tuple(tops[i - 1])], patches[tuple(tops[j - 1])]
+                if pi > 0 and pj > 0 and pi != pj:
+                    continue
             n = int(np.ceil(np.linalg.norm(tops[i - 1] - tops[j - 1]))) + 2
             t = np.linspace(0.0, 1.0, n)[:, None]
             line = np.rint(tops[i - 1] * (1 - t) + tops[j - 1] * t).astype(int)
@@ -363,10 +431,11 @@ def fit_cap(points: np.ndarray, x0: np.ndarray, cfg: EstimateConfig, rng: np.ran
 
 # ----------------------------------------------------------------------------- the estimator
 
-def _score(fit: CapFit, points: np.ndarray, used: np.ndarray, rim_height_m: float, cfg: EstimateConfig) -> float:
+def _score(fit: CapFit, points: np.ndarray, used: np.ndarray, rim_height_m: float, cfg: EstimateConfig,
+           coverage: float = 1.0) -> float:
     """Confidence in [0, 1]: the share of the region's points on the fitted surface, times a
     plausibility factor (diameter in range, height ratio inside its bounds, the cap's rim well above
-    the casing, enough points)."""
+    the casing, enough points, its disc seen from above covered by data: ``_coverage``)."""
     if not len(points):
         return 0.0
     inlier = float(np.mean(np.abs(fit.residuals(points)) < INLIER_M))
@@ -376,8 +445,9 @@ def _score(fit: CapFit, points: np.ndarray, used: np.ndarray, rim_height_m: floa
     edge = RATIO_EDGE  # a ratio pinned at its bound is a fit that failed
     plausible *= float(np.clip((k - HEIGHT_RATIO[0]) / edge, 0.0, 1.0)
                        * np.clip((HEIGHT_RATIO[1] - k) / edge, 0.0, 1.0))
-    plausible *= float(np.clip(rim_height_m / 0.01, 0.0, 1.0))
+    plausible *= float(np.clip(rim_height_m / RIM_FULL_M, 0.0, 1.0))
     plausible *= float(np.clip(used.sum() / max(cfg.min_points, 1), 0.0, 1.0))
+    plausible *= float(np.clip((coverage - COVER[0]) / (COVER[1] - COVER[0]), 0.0, 1.0))
     return float(np.clip(inlier, 0.0, 1.0) * plausible)
 
 
@@ -388,24 +458,43 @@ class Casing(Protocol):
 
 
 def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0,
-                       casing: Casing | None = None) -> list[Detection]:
+                       casing: Casing | None = None, cap_like: np.ndarray | None = None) -> list[Detection]:
     """Every mushroom on a fused cloud of a bed (world frame, z up: the height map looks down z).
 
-    ``casing``: the casing the heights are measured from (a ``Plane``, or ``bedframe``'s
-    ``CasingSurface`` for an uneven one); default, the RANSAC plane of the points."""
+    ``casing``: the casing the heights are measured from (a ``Plane``, ``ground``'s
+    ``LocalCasing`` for a rough bed, or ``bedframe``'s ``CasingSurface`` for an uneven one);
+    default, the RANSAC plane of the points. ``cap_like``: per point, whether its colour marks it
+    as a cap (``colour.cap_like``; None without colours): a fit whose points are mostly not is
+    casing shaped like a cap (a clump) and is dropped."""
     rng = np.random.default_rng(seed)
     if len(points) < 100:
         return []
     plane = casing if casing is not None else fit_casing_plane(points, cfg.plane_threshold_m, seed)[0]
     heights = plane.height(points)
     fg = heights > cfg.min_height_m
-    p, hgt = points[fg], heights[fg]
-    if len(p) < cfg.min_points:
+    reference = getattr(plane, "plane", None)
+    low = np.zeros(len(points), dtype=bool)
+    if reference is not None and cap_like is not None:
+        # On a rough casing a cap-coloured point below min_height_m is a cap's or a stem's: the part
+        # of a partly sunk cap that shows between the casing and that height. Such points split no
+        # instances and start no fit; the refits take those on a cap's surface (``_assign``).
+        low = np.asarray(cap_like, dtype=bool) & (heights > LOW_CAP_M) & ~fg
+    if fg.sum() < cfg.min_points:
         return []
-    hmap = height_map(p[:, :2], hgt, cfg.grid_m)
+    keep = fg | low
+    p, hgt, is_low = points[keep], heights[keep], low[keep]
+    like = None if cap_like is None else np.asarray(cap_like, dtype=bool)[keep]
+    if reference is not None:
+        # A local casing surface (ground.LocalCasing) says what stands on the casing; the caps'
+        # shapes are split on their heights above the bed's plane, which a surface interpolated
+        # under a cap would tilt (a sunk cap's top would slide to its low side). A constant lift
+        # keeps every such height above min_height_m, where the background's 0 lies below them.
+        hgt = reference.height(p)
+        hgt = hgt + max(0.0, cfg.min_height_m + 1e-6 - float(hgt[~is_low].min()))
+    hmap = height_map(p[~is_low, :2], hgt[~is_low], cfg.grid_m)
     labels, tops = split_instances(hmap, cfg)
     iy, ix = hmap.cells(p[:, :2])
-    point_label = labels[iy, ix]
+    point_label = np.where(is_low, 0, labels[iy, ix])
     contested = _contested(labels, CONTESTED_CELLS)[iy, ix]
     # Points well under the top surface of their cell: the stem under a cap, seen from the side.
     under_top = np.nan_to_num(hmap.height, nan=0.0)[iy, ix] - hgt > UNDER_TOP_M
@@ -446,8 +535,15 @@ def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0,
             continue
         fit, used = fit_cap(p[mine], first.params, cfg, rng, rounds=2, max_points=cfg.fit_max_points,
                             soft_start=False, max_radius_m=a_max)
-        rim_height = float(plane.height(fit.underside_centre()[None])[0])
-        score = _score(fit, p[mine], used, rim_height, cfg)
+        # On a rough casing, points of a cap's colour vouch for it where its rim hides in the casing
+        # (a partly sunk cap on a short stem); the rim's height is then no test of plausibility.
+        vouched = reference is not None and like is not None and float(np.mean(like[mine])) >= CAP_COLOUR_SHARE
+
+        def rim_of(f: CapFit, vouched: bool = vouched) -> float:
+            r = _rim_height(plane, f)
+            return max(r, RIM_FULL_M) if vouched else r
+
+        score = _score(fit, p[mine], used, rim_of(fit), cfg, _coverage(fit, p))
         if fit.params[6] > HEIGHT_RATIO[1] - RATIO_EDGE:
             # Pinned at the deepest cap: the margin grew down onto what lies under a too-wide rim
             # (the fused surface under a big cap's edge, a stem). Start again narrower and upright.
@@ -455,13 +551,44 @@ def estimate_mushrooms(points: np.ndarray, cfg: EstimateConfig, seed: int = 0,
             x1[3:5], x1[5], x1[6] = 0.0, RETRY_SHRINK * fit.radius, TYPICAL_HEIGHT_RATIO
             retry, r_used = fit_cap(p[mine], x1, cfg, rng, max_points=cfg.fit_max_points,
                                     max_radius_m=RETRY_SHRINK * fit.radius)
-            r_rim = float(plane.height(retry.underside_centre()[None])[0])
-            r_score = _score(retry, p[mine], r_used, r_rim, cfg)
+            r_score = _score(retry, p[mine], r_used, rim_of(retry), cfg, _coverage(retry, p))
             if r_score > score:
                 fit, used, score = retry, r_used, r_score
+        if like is not None and used.any() and float(np.mean(like[mine][used])) < CAP_COLOUR_SHARE:
+            continue   # the colour of casing: a lump of it, not a cap
         detections.append(Detection(fit.apex.copy(), fit.axis, 2.0 * fit.radius, fit.height, score, int(used.sum())))
     detections = [d for d in detections if d.score >= cfg.min_score]
     return _suppress_duplicates(detections, cfg.peak_radius_m)
+
+
+def _coverage(fit: CapFit, points: np.ndarray) -> float:
+    """Share of the fitted cap's disc, seen from above, that the data cover: cells of
+    ``COVER_CELL_M`` within ``COVER_RADIUS`` of its radius (in plan, about its apex) holding a point
+    within ``GATE_M`` of its surface. The fused views all look down on a cap, so its top is seen
+    whole; a fit spanning more than one small cap (two buttons under one dome) leaves most of
+    its disc empty."""
+    a = COVER_RADIUS * fit.radius
+    n = max(1, math.ceil(a / COVER_CELL_M))
+    centres = (np.arange(-n, n) + 0.5) * COVER_CELL_M
+    disc = np.hypot(centres[:, None], centres[None, :]) < a
+    rel = points[:, :2] - fit.apex[:2]
+    near = np.all(np.abs(rel) < n * COVER_CELL_M, axis=1)
+    near &= np.abs(fit.residuals(points)) < GATE_M if near.any() else near
+    ij = np.floor(rel[near] / COVER_CELL_M).astype(int) + n
+    covered = np.zeros(disc.shape, dtype=bool)
+    covered[ij[:, 0], ij[:, 1]] = True
+    return float((covered & disc).sum() / max(int(disc.sum()), 1))
+
+
+def _rim_height(casing: Casing, fit: CapFit) -> float:
+    """Height of the fitted cap's underside above the casing (m): under it, or on a local casing
+    surface (``ground.LocalCasing``) above the lowest casing within ``SINK_RING_M`` of its rim: a
+    partly sunk cap's rim lies under the casing on its high side, not on its low one."""
+    under = fit.underside_centre()
+    lowest = getattr(casing, "height_above_lowest", None)
+    if lowest is None:
+        return float(casing.height(under[None])[0])
+    return float(lowest(under, fit.radius + SINK_RING_M))
 
 
 def _contested(labels: np.ndarray, cells: int) -> np.ndarray:

@@ -6,7 +6,11 @@ floor). Its grid is saved in VGN's convention: ``grid[i, j, k]`` is the voxel at
 value ``(tsdf + 1) / 2`` in (0, 1) near surfaces (0.5 on the surface) and 0 where unobserved or
 beyond the truncation band, the values Open3D's ``extract_voxel_grid`` gives VGN.
 
-The fine volume (``voxel_m``) gives the point cloud with normals that the pose estimation works on.
+The fine volume (``voxel_m``) gives the point cloud with normals that the pose estimation works on,
+and with colours where every frame has a colour image (an RGB-D camera): the volume then carries a
+colour per voxel, Open3D's weighted running mean of the pixels that saw it (Curless & Levoy
+1996's averaging applied to colour, as in Newcombe et al. 2011's KinectFusion); depth alone fuses
+exactly as without.
 It is Open3D's sparse ``VoxelBlockGrid`` (the tensor successor of ``ScalableTSDFVolume``, whose
 legacy implementation integrates nothing in the 0.20 wheel: every extraction comes back empty).
 Depth pixels whose points fall outside the bed (plus a margin) are not integrated: the casing
@@ -53,10 +57,13 @@ class Fusion:
     points: np.ndarray      # (N, 3)
     normals: np.ndarray     # (N, 3), unit, pointing out of the surface
     vgn: VgnGrid
+    colors: np.ndarray | None = None   # (N, 3) RGB in [0, 1], where the frames had colour
 
     def point_cloud(self) -> o3d.geometry.PointCloud:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
         pc.normals = o3d.utility.Vector3dVector(self.normals)
+        if self.colors is not None:
+            pc.colors = o3d.utility.Vector3dVector(self.colors)
         return pc
 
 
@@ -152,8 +159,12 @@ def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed | B
     box the cube centred on it in x and y with the casing (z = 0) ``vgn_floor_m`` above its floor."""
     box = _as_box(bed)
     device = o3c.Device("CPU:0")
+    colour = bool(frames) and all(f.color is not None for f in frames)
+    names, dtypes, channels = ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1))
+    if colour:
+        names, dtypes, channels = (*names, "color"), (*dtypes, o3c.float32), (*channels, 3)
     fine = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
+        attr_names=names, attr_dtypes=dtypes, attr_channels=channels,
         voxel_size=cfg.voxel_m, block_resolution=16, block_count=_block_count(box, cfg.voxel_m), device=device)
     if vgn_origin_m is not None:
         origin = np.asarray(vgn_origin_m, dtype=float)
@@ -171,8 +182,14 @@ def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed | B
         far = float(frame.depth_m.max()) + 0.1
         blocks = fine.compute_unique_block_coordinates(depth, K, ext, depth_scale=1.0, depth_max=far,
                                                        trunc_voxel_multiplier=cfg.trunc_voxels)
-        fine.integrate(blocks, depth, K, ext, depth_scale=1.0, depth_max=far,
-                       trunc_voxel_multiplier=cfg.trunc_voxels)
+        if colour:
+            # Open3D takes float colours with float depth (uint8 only with uint16 depth)
+            rgb = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.color, dtype=np.float32) / 255.0))
+            fine.integrate(blocks, depth, rgb, K, ext, depth_scale=1.0, depth_max=far,
+                           trunc_voxel_multiplier=cfg.trunc_voxels)
+        else:
+            fine.integrate(blocks, depth, K, ext, depth_scale=1.0, depth_max=far,
+                           trunc_voxel_multiplier=cfg.trunc_voxels)
         coarse.integrate(_rgbd(frame.depth_m), _o3d_intrinsics(frame), extrinsic)
     # Open3D keeps voxels whose weight (views that saw them) is strictly above the threshold.
     threshold = min(cfg.min_views, len(frames)) - 0.5
@@ -180,12 +197,17 @@ def fuse(frames: Sequence[DepthFrame], poses: Sequence[np.ndarray], bed: Bed | B
         cloud = fine.extract_point_cloud(weight_threshold=threshold)
         points = cloud.point.positions.numpy().astype(float)
         normals = cloud.point.normals.numpy().astype(float)
+        colors = cloud.point.colors.numpy().astype(float) if colour else None
     except RuntimeError:  # Open3D raises on an empty extraction (nothing was seen)
         points, normals = np.zeros((0, 3)), np.zeros((0, 3))
+        colors = np.zeros((0, 3)) if colour else None
     inside = np.all((points >= box[0]) & (points <= box[1]), axis=1)
     points, normals = points[inside], normals[inside]
     order = np.lexsort(points.T[::-1])   # Open3D's hash map returns blocks in a thread-dependent order
-    return Fusion(points[order], normals[order], VgnGrid(vgn_grid(coarse, cfg.vgn_resolution), origin, vgn_voxel))
+    if colors is not None:
+        colors = np.clip(colors[inside][order], 0.0, 1.0)
+    return Fusion(points[order], normals[order], VgnGrid(vgn_grid(coarse, cfg.vgn_resolution), origin, vgn_voxel),
+                  colors)
 
 
 def vgn_from_points(points: np.ndarray, origin: np.ndarray, cfg: FusionConfig, cell_m: float = 0.0015) -> VgnGrid:

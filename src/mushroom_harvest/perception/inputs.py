@@ -4,7 +4,8 @@ ROS bags (a ``PointCloud2`` topic gives a ``Cloud``, depth images with ``CameraI
 a ``Recording``) are read by ``rosbag.py``.
 
 Point clouds: ``.ply`` or ``.pcd`` (Open3D's readers; ASCII or binary, with or without normals and
-colours), coordinates in any frame, in metres or millimetres (``units``). Everything downstream
+colours, which are kept: ``Cloud.colors``), coordinates in any frame, in metres or millimetres
+(``units``). Everything downstream
 works in metres: a millimetre cloud is scaled by 0.001 on reading, and "the input frame" means
 the file's axes and origin with lengths in metres.
 
@@ -56,11 +57,13 @@ MIN_EXTENT_M, MAX_EXTENT_M = 0.02, 20.0   # the span a bed's cloud may have (m)
 
 @dataclass(frozen=True)
 class Cloud:
-    """A point cloud in metres: points (N, 3), and normals (N, 3) when the file had them."""
+    """A point cloud in metres: points (N, 3), and normals (N, 3) and colours (N, 3, RGB in
+    [0, 1]) when the file had them."""
 
     points: np.ndarray
     normals: np.ndarray | None
     n_read: int                   # points in the file, before dropping non-finite ones
+    colors: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -113,15 +116,18 @@ def read_cloud(path: str | Path, units: str = "m") -> Cloud:
         pc = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False, remove_infinite_points=False)
     points = np.asarray(pc.points, dtype=float)
     normals = np.asarray(pc.normals, dtype=float) if pc.has_normals() else None
+    colors = np.asarray(pc.colors, dtype=float) if pc.has_colors() else None   # Open3D reads them as 0-1
     n_read = len(points)
     if n_read == 0:
         raise ConfigError(f"{path}: no points (empty or unreadable {path.suffix.lower()[1:].upper()} body)")
     finite = np.all(np.isfinite(points), axis=1)
     if normals is not None:
         normals = normals[finite]
+    if colors is not None:
+        colors = np.clip(colors[finite], 0.0, 1.0)
     points = points[finite] * scale
     check_cloud(points, str(path), units, n_read)
-    return Cloud(points, normals, n_read)
+    return Cloud(points, normals, n_read, colors)
 
 
 def check_cloud(points: np.ndarray, where: str, units: str = "m", n_read: int | None = None) -> None:
@@ -365,13 +371,15 @@ def write_recording(folder: str | Path, frames: Sequence[DepthFrame], poses: Seq
 
 
 def write_cloud(path: str | Path, points_m: np.ndarray, normals: np.ndarray | None = None, units: str = "m",
-                ascii_: bool = False) -> None:
-    """Write a cloud (metres in) as .ply/.pcd in ``units``."""
+                ascii_: bool = False, colors: np.ndarray | None = None) -> None:
+    """Write a cloud (metres in) as .ply/.pcd in ``units``; ``colors`` RGB in [0, 1]."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_m) / unit_scale(units)))
     if normals is not None:
         pc.normals = o3d.utility.Vector3dVector(np.asarray(normals))
+    if colors is not None:
+        pc.colors = o3d.utility.Vector3dVector(np.asarray(colors, dtype=float))
     if not o3d.io.write_point_cloud(str(path), pc, write_ascii=ascii_):
         raise ConfigError(f"{path}: cannot write")
 

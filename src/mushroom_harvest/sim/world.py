@@ -2,7 +2,9 @@
 
 ``BedSim`` builds a ``Scene`` into a ``World``, steps it at the physics rate while checking each
 attached mushroom's root stress (eq. 2-3) after every physics step, and saves/restores its whole
-state (the engine's state plus which mushrooms are attached and what the gripper was told).
+state (the engine's state plus which mushrooms are attached and what the gripper was told). Its
+casing and caps wear the bed's colours (``appearance.py``: seeded, varying per bed, clump and
+mushroom), which a colour camera sees; physics never reads them.
 """
 
 from __future__ import annotations
@@ -18,9 +20,10 @@ from ..config import Config
 from ..mushroom.model import root_stress
 from ..scene import Scene
 from ..task import FailureRecord
+from .appearance import Appearance, bed_seed, draw_appearance
 from .bullet import Body, Pose, World
 from .gripper import Gripper
-from .mushroom import CAP_LINK, SimMushroom
+from .mushroom import CAP_LINK, STEM_LINK, SimMushroom
 from .transforms import slerp
 
 CASING_RGBA = (0.36, 0.27, 0.2, 1.0)
@@ -51,7 +54,8 @@ class StepLog:
 class BedSim:
     """A mushroom bed (and optionally a gripper) in one PyBullet client."""
 
-    def __init__(self, scene: Scene, cfg: Config | None = None, gui: bool = False) -> None:
+    def __init__(self, scene: Scene, cfg: Config | None = None, gui: bool = False,
+                 appearance_seed: int | None = None) -> None:
         self.cfg = cfg or Config()
         self.scene = scene
         self.world = World(self.cfg.sim, gui=gui)
@@ -59,6 +63,8 @@ class BedSim:
         self.mushrooms: list[SimMushroom] = [
             SimMushroom(self.world, spec, spec.material_config(self.cfg.mushroom), self.cfg.sim, scene.bed)
             for spec in scene.mushrooms]
+        self.appearance = draw_appearance(scene, bed_seed(scene) if appearance_seed is None else appearance_seed)
+        self._paint(self.appearance)
         self.failures: list[FailureRecord | None] = [None] * len(self.mushrooms)
         self.gripper: Gripper | None = None
         self._steps_per_control = max(1, round(self.cfg.sim.control_dt_s / self.cfg.sim.physics_dt_s))
@@ -78,6 +84,22 @@ class BedSim:
                            basePosition=[0.0, 0.0, bed.casing_height - CASING_THICKNESS_M / 2.0])
         body.dynamics(-1, lateralFriction=self.cfg.sim.casing_friction)
         return body
+
+    def _paint(self, look: Appearance) -> None:
+        """Colour the casing (a rough one textured) and every cap and stem (``appearance.py``)."""
+        p = self.world.p
+        texture = look.texture_file()
+        if texture is not None:
+            try:
+                tid = p.loadTexture(str(texture))
+            finally:
+                texture.unlink(missing_ok=True)
+            p.changeVisualShape(self.casing.uid, -1, textureUniqueId=tid, rgbaColor=[1.0, 1.0, 1.0, 1.0])
+        else:
+            p.changeVisualShape(self.casing.uid, -1, rgbaColor=[*look.casing_rgb, 1.0])
+        for m in self.mushrooms:
+            p.changeVisualShape(m.body.uid, CAP_LINK, rgbaColor=[*look.cap_rgb[m.spec.id], 1.0])
+            p.changeVisualShape(m.body.uid, STEM_LINK, rgbaColor=[*look.stem_rgb[m.spec.id], 1.0])
 
     # -- parts
     def add_gripper(self, pose: Pose, opening_m: float | None = None) -> Gripper:
