@@ -86,7 +86,7 @@ def main() -> None:
     result = {
         "benchmark": "vgn_inference", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "host": platform.node(),
         "cpus": os.cpu_count(), "torch": torch.__version__, "threads": args.threads, "grids": len(grids),
-        "grid_source": args.data or "scans of generated beds",
+        "grid_source": f"grasp data {Path(args.data).name}" if args.data else "scans of generated beds",
         "forward": {k: stat(v) for k, v in times.items()},
         "speedup_median": round(float(np.median(times["three_heads"]) / np.median(times["fused"])), 2),
         "max_abs_difference": diff, "detect": stat(detect), "detect_beds": len(detect),
