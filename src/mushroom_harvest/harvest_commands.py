@@ -39,6 +39,10 @@ def echo_summary(summary: dict[str, Any], out: str) -> None:
                f"success rate {summary['success_rate']:.0%}, bruise rate {summary['bruise_rate']:.0%}, "
                f"collateral {summary['collateral_detached']}; {t['total']:.1f} s per mushroom "
                f"({t['computation']:.1f} s computing, {t['robot_motion']:.1f} s robot); wall {summary['wall_s']:.0f} s")
+    if summary.get("small_total"):   # selective harvesting: what became of the pins and buttons
+        click.echo(f"ready: harvested {summary['ready_harvested']}/{summary['ready_total']}; small (left to grow): "
+                   f"{summary['left_standing']} left standing, {summary['small_disturbed']} disturbed, "
+                   f"{summary['small_torn_out']} torn out of {summary['small_total']}")
     click.echo(f"wrote {out}/summary.json, report.html" + (", harvest.mp4" if Path(out, "harvest.mp4").exists()
                                                            else "")
                + (f"; the 3D recording {summary['recording']} opens with: rerun {Path(out, summary['recording'])}"

@@ -34,6 +34,12 @@ whose pick could not be planned or executed (no IK, no collision-free path, the 
 it) counts as an attempt too; a place that has used its attempts is skipped. The loop ends when no
 detection is left that is not skipped, or after ``harvest.max_picks`` picks.
 
+Selective harvesting: only detections perception marks ``ready`` (cap diameter at least
+``harvest.min_cap_diameter_m``) are targets; pins and small buttons are left to grow, and stay in
+every master as neighbours to protect (with the most fragile roots, ``fragile_neighbours``). When no
+ready detection is left the loop ends, as on an empty bed. The judge scores the small ones (true cap
+below the threshold) at the end: left standing, disturbed or torn out (``selective_counts``).
+
 Ground truth (which true mushroom a pick was aimed at, whether it reached the bin, the squeeze on
 each cap at every physics step, collateral) is read from the real world only inside its
 ``judging()`` block, by the judge, to *score* the run; the real world refuses it anywhere else.
@@ -154,6 +160,8 @@ class HarvestResult:
             for k, v in p.segments_s.items():
                 arm[k] = arm.get(k, 0.0) + v
         judged = [p for p in self.picks if p.verdict and p.status in VERDICT_OF_STATUS]
+        ready = [m for m in self.mushrooms if not m.get("small", False)]
+        ready_harvested = sum(m["harvested"] for m in ready)
         return {
             "mushrooms": self.mushrooms,
             "collateral_detached": self.collateral_detached,
@@ -162,6 +170,11 @@ class HarvestResult:
             "bruise_rate": bruised / n if n else 0.0,
             "picks": len(self.picks),
             "harvested": harvested,
+            # selective harvesting: the ready ones (true cap >= harvest.min_cap_diameter_m) and the small
+            "ready_total": len(ready),
+            "ready_harvested": ready_harvested,
+            "ready_harvest_rate": ready_harvested / len(ready) if ready else 0.0,
+            **selective_counts(self.mushrooms),
             "wall_s": self.wall_s,
             "end_reason": self.end_reason,
             "executor": self.executor,
@@ -186,7 +199,35 @@ class HarvestResult:
         }
 
 
+def selective_counts(mushrooms: list[dict[str, Any]]) -> dict[str, int]:
+    """The judge's counts of the small mushrooms (entries of ``HarvestLoop.result``'s ``mushrooms``
+    with ``small`` true) at the end of a run: ``left_standing`` (root holds, not disturbed),
+    ``small_disturbed`` (root holds, moved more than ``harvest.disturbed_mm``) and ``small_torn_out``
+    (root failed: torn out picking another, detached or harvested by mistake). A grower's loss is
+    the last; the second may bruise or loosen a button."""
+    small = [m for m in mushrooms if m.get("small", False)]
+    standing = [m for m in small if m["attached"] and not m["harvested"] and not m["collateral"]]
+    disturbed = sum(bool(m["disturbed"]) for m in standing)
+    return {"small_total": len(small), "left_standing": len(standing) - disturbed, "small_disturbed": disturbed,
+            "small_torn_out": len(small) - len(standing)}
+
+
 Progress = Callable[[str], None]
+
+
+def left_to_grow(detections: list[Any]) -> str:
+    """What the end reason adds where the scan saw small mushrooms (not ``ready``): how many were left."""
+    small = sum(not d.ready for d in detections)
+    return f": {small} small one{'s' if small != 1 else ''} left to grow" if small else ""
+
+
+def select_ready(grasps: list[Any], dets: list[Any]) -> Any:
+    """``grasping.select_target`` restricted to the ``ready`` detections: the best-ranked grasp whose
+    nearest cap (among all ``dets``, pins included) is a ready one; None when none is."""
+    from .grasping import select_target
+
+    options = [select_target(grasps, dets, mushroom_index=i) for i, d in enumerate(dets) if d.ready]
+    return min((s for s in options if s is not None), key=lambda s: s.scores["rank"], default=None)
 
 
 def _same_place(a: np.ndarray, b: np.ndarray) -> bool:
@@ -214,9 +255,14 @@ def harvest(scene: Scene, cfg: Config, seed: int = 0, out: Path | None = None, v
         try:
             while len(loop.picks) < cfg.harvest.max_picks:
                 scan, keep, t_scan = loop.perceive()                      # lines 2-4: scan, fuse, estimate
-                if not keep:
+                ready = [i for i in keep if scan.detections[i].ready]
+                if not ready:
                     end_reason = loop.export_end() if loop.export else \
-                        "no mushroom left to pick" if not scan.detections else "only skipped mushrooms left"
+                        "no mushroom left to pick" if not scan.detections else \
+                        "only skipped mushrooms left" if not keep or any(d.ready for d in scan.detections) \
+                        else "no ready mushroom left"
+                    end_reason += left_to_grow(scan.detections)
+                    loop.note(f"the loop ends: {end_reason}")
                     break
                 pick = loop.start_pick(scan, keep, t_scan)
                 choice = loop.choose(pick, scan, keep)                    # lines 5-6: grasps, target
@@ -603,16 +649,17 @@ class HarvestLoop:
 
     # -- lines 5-6
     def choose(self, pick: Pick, scan: Any, keep: list[int]) -> Choice | None:
-        """Grasps on the fused bed, the target matched to them; the attempt counted at its place."""
-        from .grasping import select_target
-
+        """Grasps on the fused bed, the target matched to them; the attempt counted at its place.
+        Only a ``ready`` detection is a target: the best grasp that matches one (each grasp matched to
+        its nearest cap among all the detections, so a grasp on a pin beside a ready cap is passed
+        over); the others stay in ``dets``, the master's neighbours."""
         dets = [scan.detections[i] for i in keep]
         t0 = time.perf_counter()
         grasps = self.detector.detect(scan.fusion, dets)
-        selection = select_target(grasps, dets)
+        selection = select_ready(grasps, dets)
         pick.times_s["grasp"] = time.perf_counter() - t0
         if selection is None:
-            pick.status, pick.reason = "no grasp", "no grasp candidate matched a detected mushroom"
+            pick.status, pick.reason = "no grasp", "no grasp candidate matched a ready detected mushroom"
             self.picks.pop()
             return None
         target = dets[selection.mushroom_index]
@@ -885,11 +932,21 @@ class HarvestLoop:
             for mid, t in p.grip_over_f_safe_s.items():
                 over[mid] = over.get(mid, 0.0) + t
         torn = set().union(*(p.collateral_detached for p in self.picks))
+        disturbed = set().union(*(p.disturbed for p in self.picks))
+        h = self.cfg.harvest
         mushrooms = []
         with self.world.judging():
             for spec in self.truth.mushrooms:
                 f = peak.get(spec.id, 0.0)
+                attached = self.world.attached(spec.id)
                 mushrooms.append({"id": spec.id, "harvested": self.world.in_bin(spec.id),
+                                  "cap_diameter_m": round(spec.cap_diameter, 5),
+                                  "small": bool(spec.cap_diameter < h.min_cap_diameter_m),
+                                  "attached": attached,
+                                  # moved beyond harvest.disturbed_mm: after a pick of another (the
+                                  # judge's), or where it stands at the end
+                                  "disturbed": bool(attached and (spec.id in disturbed or
+                                                                  self.world.apex_shift_mm(spec.id) > h.disturbed_mm)),
                                   "peak_grip_force_N": round(f, 4), "over_f_safe_s": round(over.get(spec.id, 0.0), 4),
                                   "bruised": bool(f > f_safe),
                                   "attempts": sum(1 for p in self.picks if p.true_id == spec.id),

@@ -44,6 +44,16 @@ def _rerun_version() -> str:
         return "<the version that wrote it>"
 
 
+def _selective(summary: dict[str, Any]) -> str:
+    """The selective-harvest line: ready ones harvested, and what became of the small ones (none on a
+    bed of ready mushrooms only, or in a summary written before these counts)."""
+    if not summary.get("small_total"):
+        return ""
+    return (f"<p>Selective harvest: {summary['ready_harvested']} of {summary['ready_total']} ready mushrooms "
+            f"harvested; of {summary['small_total']} small ones (pins, buttons) {summary['left_standing']} left "
+            f"standing, {summary['small_disturbed']} disturbed, {summary['small_torn_out']} torn out.</p>")
+
+
 def report_html(summary: dict[str, Any], video: str | None = None) -> str:
     """The report page of a harvest ``summary``."""
     rows = "".join(
@@ -61,6 +71,7 @@ def report_html(summary: dict[str, Any], video: str | None = None) -> str:
         f"success rate (harvested, not bruised) {summary['success_rate']:.0%}, bruise rate "
         f"{summary['bruise_rate']:.0%}, collateral detachments {summary['collateral_detached']}; "
         f"the loop ended: {html.escape(summary['end_reason'])}. Wall time {summary['wall_s']:.0f} s.</p>",
+        _selective(summary),
         f"<p>Per harvested mushroom: computation {t['computation']:.1f} s, robot motion {t['robot_motion']:.1f} s "
         f"(simulated), total {t['total']:.1f} s; split "
         + ", ".join(f"{k} {v:.1f} s" for k, v in t["split"].items()) + ".</p>",
