@@ -42,6 +42,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from perception import _stats  # today's benchmark's statistics (benchmarks/perception.py, beside this)
 
 from mushroom_harvest.casing import _terms
 from mushroom_harvest.config import HarvestConfig
@@ -55,12 +56,6 @@ ACCEPT = {"ready_recall": 0.97, "ready_precision": 0.97, "apex_median_mm": 2.0, 
 TODAY = Path(__file__).parent / "results" / "perception.json"
 
 
-def _stats(values: list[float]) -> dict[str, float | int | None]:
-    if not values:
-        return {"n": 0, "median": None, "p95": None, "max": None}
-    v = np.asarray(values, dtype=float)
-    return {"n": int(v.size), "median": round(float(np.median(v)), 4), "p95": round(float(np.percentile(v, 95)), 4),
-            "max": round(float(v.max()), 4)}
 
 
 class DepthOnly(Camera):
