@@ -122,7 +122,7 @@ def main() -> None:
             targets: list[int | None] = [None]
         else:
             targets = [m.id for m, c in zip(scene.mushrooms, in_clusters(scene.mushrooms), strict=True) if c]
-        with GraspTrialSim(scene, cfg) as trials:
+        with GraspTrialSim(scene, cfg, local=False) as trials:   # the judge simulates the whole bed
             for name, det in detectors.items():
                 t = time.perf_counter()
                 grasps = det.detect(res.fusion, res.detections)  # type: ignore[attr-defined]

@@ -126,7 +126,7 @@ def grasp_eval(scenes: Sequence[tuple[str, Scene]], detector: Any, detector_name
     for k, (name, scene) in enumerate(scenes):
         res = scan_scene(scene, cfg.perception, seed=seed)
         grasps = detector.detect(res.fusion, res.detections)
-        with GraspTrialSim(scene, cfg) as trials:
+        with GraspTrialSim(scene, cfg, local=False) as trials:   # the judge simulates the whole bed
             r = try_target(trials, scene, res.detections, grasps)
         per_bed.append({"scene": name, "target_id": r.target_id, "success": r.success, "reason": r.reason})
         note(f"[{k + 1}/{len(scenes)}] {name}: {len(res.detections)} detected, {len(grasps)} grasps, "
