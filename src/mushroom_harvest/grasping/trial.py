@@ -94,7 +94,9 @@ class _Bed:
 class GraspTrialSim:
     """A bed in PyBullet with a parked gripper; ``run`` executes one grasp from the same start
     state every time (in-memory save/restore). With ``local`` (the default) the close and lift
-    run in a bed of only the mushrooms near the grasp (module docstring)."""
+    run in a bed of only the mushrooms near the grasp (module docstring); ``physics_dt_s`` is
+    their physics step (default ``sim.physics_dt_s``; the grasp data use 2 ms, which must divide
+    the control period). A judge of a detector (``evaluate.py``) uses ``local=False``."""
 
     def __init__(self, scene: Scene, cfg: Config | None = None, local: bool = True,
                  physics_dt_s: float | None = None) -> None:
