@@ -18,9 +18,10 @@ do so by index, so the order never changes a result). ``fn`` must be a module-le
   send their results back to the driver, which writes every file, so a cluster run writes the
   same files as a local run.
 
-Ray's usage statistics are switched off (``RAY_USAGE_STATS_ENABLED=0``) and no dashboard is
-started: nothing is sent anywhere. Where Ray is already initialised (a test's local cluster, a
-notebook), ``run_tasks`` uses it and leaves it running.
+Ray's usage statistics are switched off (``RAY_USAGE_STATS_ENABLED=0``) and its dashboard UI
+is not asked for (``include_dashboard=False``; Ray still runs its own head and agent processes,
+on 127.0.0.1 for a private cluster): nothing is sent anywhere. Where Ray is already
+initialised (a test's local cluster, a notebook), ``run_tasks`` uses it and leaves it running.
 """
 
 from __future__ import annotations
