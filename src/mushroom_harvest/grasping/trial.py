@@ -167,22 +167,25 @@ class GraspTrialSim:
         g.move_to(flange)
 
     def _approach(self, flange: Pose, approach: np.ndarray, opening_m: float) -> set[int] | None:
-        """The approach in the whole bed: None on a collision, else the mushrooms near the hand."""
+        """The approach in the whole bed: None on a collision, else the mushrooms near the hand
+        (``local`` only: the whole bed needs no such set, and no query of the lift's top)."""
         full = self.full
         world, body = full.sim.world, full.gripper.body
         near: set[int] = set()
-        lift = Pose(flange.position + np.array([0.0, 0.0, LIFT_M]), flange.orientation)
+        reach = NEAR_M if self.local else 0.0
         poses = [Pose(flange.position - s * approach, flange.orientation)
                  for s in np.linspace(PREGRASP_M, 0.0, APPROACH_STEPS)]
-        for k, pose in enumerate([*poses, lift]):
+        if self.local:
+            poses.append(Pose(flange.position + np.array([0.0, 0.0, LIFT_M]), flange.orientation))
+        for k, pose in enumerate(poses):
             self._place(full, pose, opening_m)
-            checking = k < len(poses)
+            checking = k < APPROACH_STEPS
             if checking:
                 for c in world.closest_points(body, full.sim.casing, 0.0):
                     if c[8] < -PENETRATION_M:
                         return None
             for i, m in enumerate(full.sim.mushrooms):
-                points = world.closest_points(body, m.body, NEAR_M)
+                points = world.closest_points(body, m.body, reach)
                 if checking and any(c[8] < -PENETRATION_M for c in points):
                     return None
                 if points:
