@@ -1,4 +1,4 @@
-"""The whole harvesting loop on generated beds, true parameters perturbed (issues 7 and 20).
+"""The whole harvesting loop on generated beds, true parameters perturbed (issues 7, 19 and 20).
 
 Singles (one well-separated mushroom per bed) and clustered beds of 5-12 mushrooms, each bed
 harvested until empty; success = harvested without bruising (a bruise: the fingers' total normal
@@ -7,7 +7,7 @@ force on a cap above f_safe at any physics step). Writes the aggregates beside t
 
     .venv/bin/python benchmarks/harvest.py [--singles 20] [--clusters 4] [--samples 60] [--seed 0]
         [--engine pybullet|mujoco] [--world-spread 1.0] [--outside 0] [--uproot open-loop|closed-loop]
-        [--out benchmarks/results/harvest.json]
+        [--rough 0] [--pins 8] [--out benchmarks/results/harvest.json]
 
 ``--engine`` picks the planner's engine; the real world is always PyBullet's Panda, and the beds
 depend on the seed alone, so two runs with the same seed and another engine are the same beds.
@@ -17,6 +17,10 @@ fall outside what the planner plans for. ``--outside N``: also N runs (seeds) of
 bed of four whose true values the bed file fixes outside the assumed spread. Every pick's
 ``trajectory.json`` is checked against the Panda's four limits (``trajectories`` in the result);
 ``cycle_per_mushroom_s`` splits the time per harvested mushroom (arm motion by segment).
+``--rough N``: also N rough beds (furrows, clumps, partly sunk caps; ``docs/beds.md``) of 4-8
+harvest-size caps and ``--pins`` pins and small buttons, bed seeds ``(seed + 2) * 1000 + b``, harvested
+selectively: ``rough`` in the result counts the ready caps harvested, the small ones left standing,
+disturbed and torn out, and the bruised (issue 19's acceptance: >= 90 %, >= 98 %, 0).
 """
 
 from __future__ import annotations
@@ -86,6 +90,8 @@ def main() -> None:
     ap.add_argument("--outside", type=int, default=0, help="runs of the bed beyond the envelope")
     ap.add_argument("--uproot", choices=["open-loop", "closed-loop"], default="open-loop",
                     help="harvest.uproot_control: replay the plan, or re-plan every control period")
+    ap.add_argument("--rough", type=int, default=0, help="rough beds with pins, harvested selectively")
+    ap.add_argument("--pins", type=int, default=8, help="pins and small buttons on each rough bed")
     ap.add_argument("--out", default="benchmarks/results/harvest.json")
     args = ap.parse_args()
     cfg = Config() if args.engine is None else Config().replace(mppi={"engine": args.engine})
@@ -120,6 +126,15 @@ def main() -> None:
         result["clusters"] = agg
         print(f"clusters: {agg['success_rate']:.1%} of {agg['mushrooms']}, bruised {agg['bruise_rate']:.1%}, "
               f"collateral {agg['collateral_rate']:.1%}", flush=True)
+    if args.rough:
+        agg = evaluate_beds(cfg, args.rough, args.seed + 2, runs / "rough", min_mushrooms=4, max_mushrooms=8,
+                            bed_options={"casing": "rough", "pins": args.pins})
+        agg["pins_per_bed"] = args.pins
+        result["rough"] = agg
+        print(f"rough: ready {agg['ready_harvested']}/{agg['ready_total']} harvested "
+              f"({agg['ready_harvest_rate']:.1%}), small {agg['left_standing']}/{agg['small_total']} left standing "
+              f"({agg['small_disturbed']} disturbed, {agg['small_torn_out']} torn out), bruised {agg['bruised']}",
+              flush=True)
     if args.outside:
         scene, per = outside_bed(cfg), []
         for k in range(args.outside):

@@ -481,6 +481,11 @@ class HarvestConfig:
     rrt_time_s: float = _field(3.0, "time budget of one RRT-Connect query (s)", 0.0, 600.0)
     collision_margin_m: float = _field(0.005, "clearance the free-space motions keep from obstacles (m)", 0.0, 0.1,
                                        lo_open=False)
+    finger_casing_clearance_m: float = _field(
+        0.002, "at the grasp and on the descent the finger tips keep this from the perceived casing (m): on a rough "
+               "casing that stands close under them the hand holds the cap higher up its rim (the flat fingers still "
+               "bear on the rim's vertical band), never so high that they would not reach the band", 0.0, 0.05,
+        lo_open=False)
     min_cap_diameter_m: float = _field(
         0.032, "a detected cap is ready to pick (detections' ready: true) from this diameter on (m). A grower's rule: "
                "pick a closed cap once it has the smallest size sold and leave the smaller to grow (a button left "

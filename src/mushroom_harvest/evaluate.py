@@ -73,9 +73,12 @@ def run_harvest(scene: Scene | None, cfg: Config | None, out: Path, seed: int, v
 
 def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool = False, min_mushrooms: int = 5,
                   max_mushrooms: int = 12, workers: int | None = None,
-                  echo: Any = None, bed_workers: int | None = None, ray: str | None = None) -> dict[str, Any]:
+                  echo: Any = None, bed_workers: int | None = None, ray: str | None = None,
+                  bed_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Harvest ``beds`` generated beds (bed b: seed ``seed * 1000 + b``, true parameters perturbed with
     the same seed); write each bed's run folder, ``eval.json`` and ``eval.png`` under ``root``.
+    ``bed_options``: more of ``BedGenerator``'s fields for every bed (e.g. ``casing="rough"``,
+    ``pins=8``).
 
     Each bed is one task (``bed_task``, ``parallel.run_tasks``): one after the other here (the
     default), in ``bed_workers`` local processes, or one Ray task per bed with ``ray`` (``auto``,
@@ -103,7 +106,7 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
     argv = list(sys.argv)
     threads = 1 if parallel else None   # Open3D's too: one CPU per bed (and the same scan every time: threads.py)
     jobs = [(cfg, b, beds, n, seed * 1000 + b, singles, where / f"bed_{b:03d}", per_bed_workers, not parallel, argv,
-             threads) for b, n in enumerate(sizes)]
+             threads, bed_options) for b, n in enumerate(sizes)]
     cpus = bed_workers or ((os.cpu_count() or 1) if ray is not None else 1)
     per_bed: list[dict[str, Any] | None] = [None] * beds
     for b, summary in run_tasks(bed_task, jobs, workers=cpus, ray=ray):
@@ -121,23 +124,25 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
 
 def bed_task(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, folder: Path,
              workers: int | None, live: bool = True, argv: list[str] | None = None,
-             threads: int | None = None) -> dict[str, Any]:
+             threads: int | None = None, bed_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """One bed of ``evaluate_beds`` (a task: this process, a local process or a Ray worker): generate
     bed ``b`` of ``n`` mushrooms from ``bed_seed``, harvest it into ``folder`` (its bed.yaml, the
     run's files and its run.json, written here) and return its summary with ``summary["bed"] = b``.
     ``live``: the run's status line; ``argv``: the command line the run.json records (the driver's,
-    not a worker's); ``threads``: at most that many for Open3D (None: all cores)."""
+    not a worker's); ``threads``: at most that many for Open3D (None: all cores); ``bed_options``:
+    the generator's (``evaluate_beds``)."""
     from .threads import open3d_threads
 
     with open3d_threads(threads):
-        return _bed(cfg, b, beds, n, bed_seed, singles, folder, workers, live, argv)
+        return _bed(cfg, b, beds, n, bed_seed, singles, folder, workers, live, argv, bed_options or {})
 
 
 def _bed(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, folder: Path,
-         workers: int | None, live: bool, argv: list[str] | None) -> dict[str, Any]:
+         workers: int | None, live: bool, argv: list[str] | None, bed_options: dict[str, Any]) -> dict[str, Any]:
     from .provenance import RUN_FILE, run_record, write_run_json
 
-    scene = generate_bed(n, bed_seed, cluster_probability=0.0) if singles else generate_bed(n, bed_seed)
+    options = {"cluster_probability": 0.0, **bed_options} if singles else bed_options
+    scene = generate_bed(n, bed_seed, **options)
     folder.mkdir(parents=True, exist_ok=True)
     scene.save(folder / "bed.yaml")
     t0, status = time.perf_counter(), "failed"
@@ -148,7 +153,8 @@ def _bed(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, f
         status = "stopped"
         raise
     finally:
-        write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles},
+        write_run_json(folder / RUN_FILE, run_record(cfg, {"bed": b, "bed_seed": bed_seed, "singles": singles,
+                                                       "bed_options": bed_options},
                                                      time.perf_counter() - t0, status, argv=argv))
     summary["bed"] = b
     return summary
@@ -194,5 +200,22 @@ def aggregate(per_bed: list[dict[str, Any]]) -> dict[str, Any]:
         "cycle_per_mushroom_s": cycle,
         "wall_s": sum(b["wall_s"] for b in per_bed),
         "per_bed": [{k: b[k] for k in ("bed", "success_rate", "harvested", "collateral_detached", "wall_s")}
-                    | {"mushrooms": len(b["mushrooms"])} for b in per_bed],
+                    | {"mushrooms": len(b["mushrooms"])}
+                    | {k: b[k] for k in ("ready_total", "ready_harvested", "small_total", "left_standing",
+                                         "small_torn_out") if k in b} for b in per_bed],
+        **selective_totals(per_bed),
     }
+
+
+SELECTIVE_KEYS = ("ready_total", "ready_harvested", "small_total", "left_standing", "small_disturbed", "small_torn_out")
+
+
+def selective_totals(per_bed: list[dict[str, Any]]) -> dict[str, Any]:
+    """Selective harvesting's counts summed over beds (``pipeline.selective_counts``; beds without
+    them count nothing), the bruised mushrooms, and the rates: ready caps harvested, small ones
+    left standing (neither disturbed nor torn out)."""
+    out: dict[str, Any] = {k: sum(int(b.get(k, 0)) for b in per_bed) for k in SELECTIVE_KEYS}
+    out["bruised"] = sum(m["bruised"] for b in per_bed for m in b["mushrooms"])
+    out["ready_harvest_rate"] = out["ready_harvested"] / out["ready_total"] if out["ready_total"] else 0.0
+    out["small_left_rate"] = out["left_standing"] / out["small_total"] if out["small_total"] else 1.0
+    return out

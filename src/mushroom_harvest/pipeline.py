@@ -51,7 +51,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,7 +61,7 @@ from .config import Config, ConfigError
 from .files import write_atomic
 from .panda import PARK_Q
 from .scene import Scene, scene_from_dict
-from .task import grasp_opening_m, grip_command_N, grip_point
+from .task import grasp_opening_m, grip_command_N, grip_height
 
 SAME_PLACE_M = 0.015
 TRUTH_MATCH_M = 0.03
@@ -697,12 +697,16 @@ class HarvestLoop:
         # own axis does not change its collision cylinder)
         with ArmModel(cfg, world.base, bed, master.mushrooms) as model:
             try:
-                yaw = grasp_yaw(model, grip_point(spec), yaw, self.robot.commanded_q, grasp_opening_m(spec), spec.id,
-                                h.approach_height_m)
+                yaw, grip_m = grasp_yaw(model, spec, yaw, self.robot.commanded_q, grasp_opening_m(spec),
+                                        h.approach_height_m)
             except UnreachableError as exc:
                 pick.status, pick.reason = "unreachable", str(exc)
                 return None
-            master = fragile_neighbours(scene_from_detections(choice.dets, bed, index, yaw), index, cfg)
+            master = scene_from_detections(choice.dets, bed, index, yaw)
+            if abs(grip_m - grip_height(master.mushrooms[index])) > 1e-9:   # raised above a rough casing
+                raised = replace(master.mushrooms[index], grip_height_m=grip_m)
+                master = Scene(master.bed, tuple(raised if i == index else m for i, m in enumerate(master.mushrooms)))
+            master = fragile_neighbours(master, index, cfg)
             target_spec = master.mushrooms[index]
             self.note(f"pick {k + 1}: planning the uprooting of detection {pick.target_detection}")
             t0 = time.perf_counter()

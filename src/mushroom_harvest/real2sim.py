@@ -5,9 +5,13 @@ height. What a depth camera cannot see under the cap comes from priors, stated h
 diameter is ``STEM_RATIO`` of the cap diameter (the middle of the generator's 0.30-0.38, clipped
 to 10-20 mm), the stem reaches from the casing (the perceived bed's: a plane, or on a rough bed
 the perceived surface, where the axis meets it) along the detected axis up to the cap's
-underside, and the material is the configured (identified) one: no true parameter of the real
-world is read. The target's rotation about its own axis is set to the chosen grasp's yaw, so the
-planner's gripper closes across the cap the way the real one will.
+underside, at least ``MIN_STEM_HEIGHT_M`` long, and the material is the configured (identified)
+one: no true parameter of the real world is read. Under a cap sunk in a rough casing the scan sees
+no casing at all: the perceived surface there is interpolated from around the cap and lies a few
+millimetres above the true root, so the measured stem comes out short (1-3 mm short on generated
+beds) and the least length, not the data, sets it. The target's rotation about its own axis is
+set to the chosen grasp's yaw, so the planner's gripper closes across the cap the way the real one
+will.
 """
 
 from __future__ import annotations
@@ -22,7 +26,10 @@ from .scene import Bed, MushroomSpec, Scene
 
 STEM_RATIO = 0.34
 STEM_DIAMETER_M = (0.010, 0.020)
-MIN_STEM_HEIGHT_M = 0.01
+#: the shortest stem a master mushroom gets (m): the stem's contact shape starts
+#: ``sim.stem_contact_gap_m`` (4 mm) up from the root, so no mushroom model is shorter. (It was
+#: 10 mm, which never bound on flat beds but put a sunk cap's root 5-7 mm too deep in the master.)
+MIN_STEM_HEIGHT_M = 0.004
 ROOT_ROUNDS = 4        # fixed-point rounds that put a root on a rough perceived casing
 
 

@@ -53,6 +53,9 @@ class MushroomSpec:
     stem_height: float
     mass: float | None = None
     material: dict[str, float] = field(default_factory=dict)
+    #: where the fingers hold the cap, up the stem axis from the root (m); None: the middle of its
+    #: margin band (``task.grip_height``). Set on a master's target whose rim is near a rough casing.
+    grip_height_m: float | None = None
 
     @property
     def axis(self) -> np.ndarray:
@@ -99,6 +102,8 @@ class MushroomSpec:
         }
         if self.mass is not None:
             out["mass"] = self.mass
+        if self.grip_height_m is not None:
+            out["grip_height_m"] = self.grip_height_m
         out.update(self.material)
         return out
 
@@ -160,7 +165,7 @@ _SIZE_RANGES = {  # key: (lo, hi) in metres, lo exclusive
     "stem_diameter": (0.0, 0.1), "stem_height": (0.0, 0.2),
 }
 MAX_CAP_HEIGHT_RATIO = 0.6  # the dome above the margin must not exceed a hemisphere
-_MUSHROOM_KEYS = ("id", "position", "orientation", *_SIZE_RANGES, "mass", *MATERIAL_KEYS)
+_MUSHROOM_KEYS = ("id", "position", "orientation", *_SIZE_RANGES, "mass", "grip_height_m", *MATERIAL_KEYS)
 
 
 def _vector(where: str, value: Any, n: int) -> tuple[float, ...]:
@@ -204,8 +209,12 @@ def parse_mushroom(data: Any, where: str) -> MushroomSpec:
         raise ConfigError(f"{where}.stem_diameter = {sizes['stem_diameter']}: must be < cap_diameter "
                           f"= {sizes['cap_diameter']}")
     mass = None if data.get("mass") is None else _positive(f"{where}.mass", data["mass"], 0.0, 5.0)
+    grip = data.get("grip_height_m")
+    if grip is not None:
+        grip = _positive(f"{where}.grip_height_m", grip, 0.0, sizes["stem_height"] + sizes["cap_height"])
     material = {k: data[k] for k in MATERIAL_KEYS if k in data}
-    spec = MushroomSpec(id=mid, position=pos, orientation=quat, mass=mass, material=material, **sizes)
+    spec = MushroomSpec(id=mid, position=pos, orientation=quat, mass=mass, material=material, grip_height_m=grip,
+                        **sizes)
     spec.material_config(MushroomConfig())  # validate the overrides now, with a clear line
     return spec
 

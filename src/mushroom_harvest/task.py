@@ -122,7 +122,11 @@ def start_grip_N(spec: MushroomSpec, cfg: Config) -> float:
 
 
 def grip_height(spec: MushroomSpec) -> float:
-    """How far up the stem axis the fingers hold a cap: the middle of its margin band (m)."""
+    """How far up the stem axis the fingers hold a cap (m): the middle of its margin band, or the
+    spec's own ``grip_height_m`` (raised where a rough casing stands close under the finger tips,
+    ``motion.pick.casing_grip_height``)."""
+    if spec.grip_height_m is not None:
+        return float(spec.grip_height_m)
     return spec.stem_height + margin_height(spec.cap_height) / 2.0
 
 

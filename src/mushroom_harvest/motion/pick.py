@@ -19,17 +19,19 @@ joint segments the real arm can follow.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..config import Config, ConfigError
-from ..hand import top_down
+from ..hand import FINGER_JOINT_Z_M, TCP_OFFSET_M, top_down
+from ..mushroom.geometry import margin_height
 from ..panda import PARK_Q
 from ..planning.waypoints import Waypoint
-from ..scene import MushroomSpec
+from ..scene import Bed, MushroomSpec
 from ..sim.arm import ArmModel, UnreachableError
+from ..task import grip_height
 from .rrt import plan_joint_path
 from .trajectory import Fractions, Segment, check_limits, spline_timing, time_dense_path, time_joint_path
 
@@ -110,8 +112,10 @@ def _no_jumps(path: np.ndarray, what: str) -> None:
 
 
 def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.ndarray, orientation: np.ndarray,
-                   cfg: Config, opening_m: float | None, what: str, margin_m: float | None = None) -> Segment:
-    """A straight TCP line at fixed orientation, IK-tracked from ``q0``, collision-checked and timed."""
+                   cfg: Config, opening_m: float | None, what: str, margin_m: float | None = None,
+                   casing_margin_m: float | None = None, ignore: tuple[str, ...] = ()) -> Segment:
+    """A straight TCP line at fixed orientation, IK-tracked from ``q0``, collision-checked (``margin_m``;
+    ``casing_margin_m`` from the casing, default the same; not the pairs in ``ignore``) and timed."""
     length = float(np.linalg.norm(end - start))
     n = max(2, int(np.ceil(length / CARTESIAN_STEP_M)) + 1)
     qs = [q0]
@@ -120,7 +124,7 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
     path = np.array(qs)
     _no_jumps(path, what)
     for q in path[:: max(1, n // 20)]:
-        hits = model.collisions(q, opening_m, margin_m)
+        hits = model.collisions(q, opening_m, margin_m, casing_margin_m, ignore)
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
@@ -148,42 +152,107 @@ def free_move(model: ArmModel, start: np.ndarray, goal: np.ndarray, cfg: Config,
 
 
 YAW_STEP_RAD = np.radians(15.0)
+MIN_RIM_OVERLAP_M = 0.001   # a raised grip still has the finger plates this far down the cap's rim band
+RAISE_TIE_M = 5e-4          # grips raised less than this rank with the unraised ones (grasp_yaw)
+_FOOTPRINT = (5, 3)          # height samples across a finger's width and thickness
 
 
-def grasp_yaw(model: ArmModel, grasp_tcp: np.ndarray, yaw_rad: float, q_seed: np.ndarray, opening_m: float,
-              target_id: int, approach_height_m: float) -> float:
-    """The yaw of the top-down grasp the arm will use: the detector's ``yaw_rad`` if the hand fits
-    there (open hand at the grasp, clear of the other known mushrooms by the collision margin, IK
-    at the grasp and the pre-grasp), else the nearest yaw in 15 deg steps that does. Each yaw has
+def finger_footprint(tcp: np.ndarray, yaw_rad: float, opening_m: float, cfg: Config) -> np.ndarray:
+    """(x, y) points under the two open fingers of a top-down grasp at ``tcp`` (their bottom faces,
+    ``finger_width_m`` by ``finger_thickness_m``, centred ``opening / 2 + thickness / 2`` either
+    side of the TCP along the closing direction ``(-sin yaw, cos yaw)``, as ``hand.top_down``)."""
+    g = cfg.gripper
+    close_dir = np.array([-np.sin(yaw_rad), np.cos(yaw_rad)])
+    across = np.array([np.cos(yaw_rad), np.sin(yaw_rad)])
+    u = np.linspace(-0.5, 0.5, _FOOTPRINT[0]) * g.finger_width_m
+    v = np.linspace(-0.5, 0.5, _FOOTPRINT[1]) * g.finger_thickness_m
+    pts = []
+    for side in (1.0, -1.0):
+        centre = np.asarray(tcp[:2]) + side * close_dir * (opening_m / 2.0 + g.finger_thickness_m / 2.0)
+        pts.append(centre + u[:, None, None] * across + v[None, :, None] * close_dir)
+    return np.concatenate([p.reshape(-1, 2) for p in pts])
+
+
+def casing_grip_height(spec: MushroomSpec, bed: Bed, yaw_rad: float, opening_m: float,
+                       cfg: Config) -> tuple[float | None, str]:
+    """How far up its axis a top-down hand at ``yaw_rad`` holds ``spec`` (``task.grip_height``'s
+    sense), with the open fingers' tips ``harvest.finger_casing_clearance_m`` above the highest
+    point of ``bed``'s casing under them: the middle of the cap's margin band where that is clear
+    (always on a flat casing at the mushroom's root), else higher. The finger plates are flat and
+    vertical, so a raised hand still bears on the band, the cap's widest part, as long as the
+    plates reach ``MIN_RIM_OVERLAP_M`` down it. (None, why) where they would not."""
+    default = grip_height(replace(spec, grip_height_m=None))
+    axis_z = float(spec.axis[2])
+    tip_below = FINGER_JOINT_Z_M + cfg.gripper.finger_length_m - TCP_OFFSET_M   # tips under the TCP (m)
+    need = -np.inf   # a flat casing lies under the root, far below tips at the band
+    if not bed.casing.is_flat:
+        tcp = np.asarray(spec.position) + spec.axis * default
+        pts = finger_footprint(tcp, yaw_rad, opening_m, cfg)
+        tips_z = float(np.max(bed.height_at(pts[:, 0], pts[:, 1]))) + cfg.harvest.finger_casing_clearance_m
+        need = (tips_z + tip_below - float(spec.position[2])) / axis_z
+    height = max(default, need)
+    band_top = spec.stem_height + margin_height(spec.cap_height)
+    if height - tip_below / axis_z > band_top - MIN_RIM_OVERLAP_M:
+        return None, (f"the casing beside the cap stands too high: finger tips "
+                      f"{cfg.harvest.finger_casing_clearance_m * 1e3:.0f} mm above it would not reach "
+                      f"{MIN_RIM_OVERLAP_M * 1e3:.0f} mm down the cap's rim")
+    return float(height), ""
+
+
+def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.ndarray, opening_m: float,
+              approach_height_m: float) -> tuple[float, float]:
+    """The yaw of the top-down grasp the arm will use and how high up the cap it holds (``spec``'s
+    grip height, m up its axis): the detector's ``yaw_rad`` if the hand fits there (its tips clear
+    of the casing, ``casing_grip_height``; the open hand at the grasp clear of the other known
+    mushrooms by the collision margin and of the casing by half the fingers' casing clearance; IK
+    at the grasp and the pre-grasp), else the nearest yaw in 15 deg steps that does. Where the
+    casing makes the hand hold higher, the yaws with the lowest grip come first. Each yaw has
     a twin ``yaw + pi`` (a parallel-jaw grasp is symmetric); of the two, the one with the most
     margin to the joint limits (the Panda's last joint spans 5.93 rad, less than a turn). Raises
     UnreachableError with the reason of the detector's own yaw when none fits."""
     from ..panda import LIMITS
 
-    model.ignored = {target_id}
+    cfg = model.cfg
+    casing_margin = 0.5 * cfg.harvest.finger_casing_clearance_m
+    default = grip_height(replace(spec, grip_height_m=None))
     first_reason = ""
-    for k in (0, 1, -1, 2, -2, 3, -3, 4, -4, 5, -5, 6):
-        best, best_margin = None, -np.inf
-        for twin in (0.0, np.pi):
-            yaw = float((yaw_rad + k * YAW_STEP_RAD + twin + np.pi) % (2 * np.pi) - np.pi)
-            orn = top_down(grasp_tcp, yaw).orientation
-            try:
-                q = model.ik(grasp_tcp, orn, q_seed, restarts=4)
-                model.ik(grasp_tcp + np.array([0.0, 0.0, approach_height_m]), orn, q, restarts=2)
-            except UnreachableError as exc:
-                first_reason = first_reason or str(exc)
-                continue
-            hits = model.collisions(q, opening_m)
-            if hits:
-                first_reason = first_reason or f"the open hand at the grasp would touch {', '.join(hits)}"
-                continue
-            margin = float(np.min(np.minimum(q - LIMITS.lower, LIMITS.upper - q)))
-            if margin > best_margin:
-                best, best_margin = yaw, margin
-        if best is not None:
-            model.ignored = set()
-            return best
-    model.ignored = set()
+    # each step's grip height (a yaw and its twin share the fingers' footprint); the raised ones
+    # after those at the band's middle, lowest first: the more of the rim band the plates cover,
+    # the better the cap stays in the fingers as it is lifted out of its hollow
+    candidates = []
+    for order, k in enumerate((0, 1, -1, 2, -2, 3, -3, 4, -4, 5, -5, 6)):
+        yaw0 = float(yaw_rad + k * YAW_STEP_RAD)
+        height, why = casing_grip_height(spec, model.bed, yaw0, opening_m, cfg)
+        if height is None:
+            first_reason = first_reason or why
+            continue
+        raised = height - default > RAISE_TIE_M
+        candidates.append((height if raised else default, order, yaw0, height))
+    model.ignored = {spec.id}
+    try:
+        for _, _, yaw0, height in sorted(candidates):
+            best, best_margin = None, -np.inf
+            grasp_tcp = np.asarray(spec.position) + spec.axis * height
+            for twin in (0.0, np.pi):
+                yaw = float((yaw0 + twin + np.pi) % (2 * np.pi) - np.pi)
+                orn = top_down(grasp_tcp, yaw).orientation
+                try:
+                    q = model.ik(grasp_tcp, orn, q_seed, restarts=4)
+                    model.ik(grasp_tcp + np.array([0.0, 0.0, approach_height_m]), orn, q, restarts=2)
+                except UnreachableError as exc:
+                    first_reason = first_reason or str(exc)
+                    continue
+                hits = model.collisions(q, opening_m, casing_margin_m=casing_margin)
+                if hits:
+                    first_reason = first_reason or f"the open hand at the grasp would touch {', '.join(hits)}"
+                    continue
+                margin = float(np.min(np.minimum(q - LIMITS.lower, LIMITS.upper - q)))
+                if margin > best_margin:
+                    best, best_margin = (yaw, height), margin
+            if best is not None:
+                return best
+    finally:
+        model.ignored = set()
     raise UnreachableError(f"no top-down grasp yaw fits: {first_reason}")
 
 
@@ -200,8 +269,12 @@ def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q:
     lift_p = np.array([end_p[0], end_p[1], lift_z])
     model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
     model.ignored = {target.id}
-    # it starts where the plan left the hand, next to the neighbours: contact-free is the test
-    segments = [cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0)]
+    # it starts where the plan left the hand, next to the neighbours: contact-free is the test. Not
+    # with the casing: a plan may end with a finger resting on it (a sunk cap's hollow, a bend that
+    # ran out of time low), and a hand moving straight up cannot run into a height field, which
+    # has no overhang; the arm's links are still checked against it
+    segments = [cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0,
+                               ignore=("hand-casing",))]
     model.carry(target)
     hold = max(grip_N, h.carry_grip_N)
     segments[-1].grip_N = np.full(len(segments[-1].t), hold)
@@ -244,7 +317,9 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
     segments = [free_move(model, q_now, q_pre, cfg, "approach", plan.opening_m)]
     segments[0].open_to_m = plan.opening_m
     model.ignored = {target.id}
-    segments.append(cartesian_line(model, q_pre, pre_p, grasp_p, grasp_q, cfg, plan.opening_m, "descent"))
+    # the descent ends at the grasp, whose fingers keep half their casing clearance (grasp_yaw)
+    segments.append(cartesian_line(model, q_pre, pre_p, grasp_p, grasp_q, cfg, plan.opening_m, "descent",
+                                   casing_margin_m=0.5 * h.finger_casing_clearance_m))
     q_grasp = segments[-1].q[-1]
     segments.append(Segment("close", np.array([0.0, 1e-3]), np.stack([q_grasp] * 2), np.zeros((2, 7)),
                             grip_N=np.full(2, plan.initial_grip_N), hold_s=CLOSE_SETTLE_S))

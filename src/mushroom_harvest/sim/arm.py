@@ -180,10 +180,14 @@ class ArmModel:
                           f"{reach:.3f} m from the base; the Panda reaches ~0.855 m)")
 
     # -- collisions
-    def collisions(self, q: np.ndarray, opening_m: float | None = None, margin_m: float | None = None) -> list[str]:
-        """What the arm, the hand or the carried mushroom at ``q`` comes within ``margin_m`` of."""
+    def collisions(self, q: np.ndarray, opening_m: float | None = None, margin_m: float | None = None,
+                   casing_margin_m: float | None = None, ignore: tuple[str, ...] = ()) -> list[str]:
+        """What the arm, the hand or the carried mushroom at ``q`` comes within ``margin_m`` of
+        (``casing_margin_m`` of the casing; default ``margin_m``), as ``mover-obstacle`` pairs;
+        the pairs named in ``ignore`` (e.g. ``"hand-casing"``) are not checked."""
         self.checks += 1
         margin = self.cfg.harvest.collision_margin_m if margin_m is None else margin_m
+        casing_margin = margin if casing_margin_m is None else casing_margin_m
         self.set_q(q, opening_m)
         hits: list[str] = []
         movers = [("arm", self.arm), ("hand", self.hand.body)]
@@ -193,9 +197,10 @@ class ArmModel:
                                                  if i not in self.ignored]
         for name, mover in movers:
             for oname, obstacle in obstacles:
-                if name == "payload" and oname == "casing":
+                if (name == "payload" and oname == "casing") or f"{name}-{oname}" in ignore:
                     continue
-                pts = self.p.getClosestPoints(mover.uid, obstacle.uid, margin)
+                pts = self.p.getClosestPoints(mover.uid, obstacle.uid,
+                                              casing_margin if oname == "casing" else margin)
                 if name == "arm":
                     pts = [c for c in pts if c[3] in ARM_LINKS]
                 if pts:
