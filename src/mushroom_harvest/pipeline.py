@@ -93,6 +93,7 @@ class Pick:
     true_id: int | None = None           # the real mushroom it was aimed at (judging only)
     grasp: dict[str, Any] | None = None
     selection: dict[str, Any] | None = None
+    hold: dict[str, float] | None = None  # the arm's grasp: yaw, grip height and how far a rough casing raised it
     plan: dict[str, Any] | None = None
     status: str = "planned"              # harvested | not detached | lost | unreachable | plan failed
     reason: str = ""
@@ -319,6 +320,7 @@ class Choice:
     selection: Any
     place: int                 # index of the target's place in the loop's attempt record
     held: int                  # earlier picks at this place whose root held
+    cloud: Any = None          # the fused scan's points (what the grasp keeps the fingers off)
 
 
 @dataclass
@@ -676,13 +678,13 @@ class HarvestLoop:
         with self.world.judging():   # the judge notes the true mushroom aimed at (scoring only)
             pick.true_id = self.world.truth_of(target.apex, TRUTH_MATCH_M)
         self.recorder.grasps(pick, scan, dets, grasps, selection, self.world.sim.time_s)
-        return Choice(dets, selection, place, self.held_at.get(place, 0))
+        return Choice(dets, selection, place, self.held_at.get(place, 0), scan.fusion.points)
 
     # -- lines 7-9
     def plan(self, pick: Pick, choice: Choice) -> Motion | None:
         """Real2Sim on the perceived bed, MPPI in the master, IK and RRT-Connect for the arm; None
         (and the pick's status) where a step fails."""
-        from .motion.pick import UprootPlan, grasp_yaw, pick_segments
+        from .motion.pick import UprootPlan, grasp_yaw, pick_segments, unmodelled_points
         from .planning.planner import plan_uprooting
         from .real2sim import hand_yaw, scene_from_detections
         from .sim.arm import ArmModel, UnreachableError
@@ -697,12 +699,15 @@ class HarvestLoop:
         # own axis does not change its collision cylinder)
         with ArmModel(cfg, world.base, bed, master.mushrooms) as model:
             try:
+                points = None if choice.cloud is None else unmodelled_points(choice.cloud, bed, master.mushrooms)
                 yaw, grip_m = grasp_yaw(model, spec, yaw, self.robot.commanded_q, grasp_opening_m(spec),
-                                        h.approach_height_m)
+                                        h.approach_height_m, points)
             except UnreachableError as exc:
                 pick.status, pick.reason = "unreachable", str(exc)
                 return None
             master = scene_from_detections(choice.dets, bed, index, yaw)
+            pick.hold = {"yaw_deg": round(float(np.degrees(yaw)), 2), "grip_height_m": round(grip_m, 6),
+                         "raised_mm": round((grip_m - grip_height(master.mushrooms[index])) * 1e3, 2)}
             if abs(grip_m - grip_height(master.mushrooms[index])) > 1e-9:   # raised above a rough casing
                 raised = replace(master.mushrooms[index], grip_height_m=grip_m)
                 master = Scene(master.bed, tuple(raised if i == index else m for i, m in enumerate(master.mushrooms)))

@@ -384,7 +384,11 @@ class BedGenerator:
     ordinary cap. ``pins`` more mushrooms are pins and small buttons: caps of ``pin_cap_diameter_m``
     (log-uniform: more pins than buttons), rounder (``pin_cap_height_ratio``), the harvest stems'
     diameter ratio, stems ``pin_stem_height_ratio`` times the cap diameter, placed after the
-    harvest-size caps by the same spacing rules, from their own stream of the seed."""
+    harvest-size caps by the same spacing rules, from their own stream of the seed, except that a
+    pin set beside another cap keeps ``pin_touch_gap_m`` from it: PyBullet's convex caps collide
+    about 1.3 mm wider than their nominal shape, so at the harvest caps' 0.3-1.5 mm two caps start
+    interpenetrated, and the push apart tears out a pin's root (a 9 mm pin's root yields under
+    about 2 mN at its cap) before anything has touched it."""
 
     size: tuple[float, float] = (0.30, 0.30)
     cap_diameter_m: tuple[float, float] = (0.035, 0.055)
@@ -407,6 +411,7 @@ class BedGenerator:
     pin_cap_height_ratio: tuple[float, float] = (0.45, 0.58)
     pin_stem_height_ratio: tuple[float, float] = (0.5, 1.0)   # stem height / cap diameter
     pin_stem_diameter_m: tuple[float, float] = (0.0015, 0.012)
+    pin_touch_gap_m: tuple[float, float] = (0.002, 0.004)     # gap between a clustered pin and its neighbour
 
     def generate(self, n: int, seed: int) -> Scene:
         if n < 0:
@@ -463,11 +468,12 @@ class BedGenerator:
         radius = _footprint_radius(cap_d, cap_h, tilt)
         if placed and rng.random() < self.cluster_probability:
             other = placed[rng.integers(len(placed))]
-            gap = rng.uniform(*self.touch_gap_m)
+            touch = self.pin_touch_gap_m if pin else self.touch_gap_m
+            gap = rng.uniform(*touch)
             phi = rng.uniform(0, 2 * math.pi)
             centre = other.cap_base_centre[:2] + (_footprint(other) + radius + gap) * \
                 np.array([math.cos(phi), math.sin(phi)])
-            min_gap = self.touch_gap_m[0]
+            min_gap = touch[0]
         else:
             half = np.array(self.size) / 2.0 - self.margin_m - radius
             if np.any(half <= 0):

@@ -199,23 +199,70 @@ def casing_grip_height(spec: MushroomSpec, bed: Bed, yaw_rad: float, opening_m: 
     return float(height), ""
 
 
+UNMODELLED_HEIGHT_M = 0.003   # scan points this far above the perceived casing stand on it
+UNMODELLED_MIN_POINTS = 3      # so many of them in the fingers' way block a grasp (fewer: noise)
+POINT_CLEARANCE_M = 0.001      # the open fingers and their descent keep this from such points
+
+
+def unmodelled_points(cloud: np.ndarray, bed: Bed, specs: Sequence[MushroomSpec],
+                      pad_m: float = 0.0015) -> np.ndarray:
+    """The fused scan's points that stand ``UNMODELLED_HEIGHT_M`` above the perceived casing and
+    that no master mushroom explains (outside every one's cylinder, cap radius plus ``pad_m``,
+    root to apex plus ``pad_m``): what the scan saw but no detection became, such as a pin or a
+    button too small to detect. The arm's model does not hold them; ``grasp_yaw`` keeps the
+    fingers off them."""
+    pts = np.asarray(cloud, dtype=float).reshape(-1, 3)
+    if len(pts) == 0:
+        return pts
+    keep = pts[:, 2] > bed.height_at(pts[:, 0], pts[:, 1]) + UNMODELLED_HEIGHT_M
+    for sp in specs:
+        rel = pts - np.asarray(sp.position)
+        along = rel @ sp.axis
+        radial = np.linalg.norm(rel - np.outer(along, sp.axis), axis=1)
+        inside = (radial < sp.cap_diameter / 2.0 + pad_m) & (along < sp.stem_height + sp.cap_height + pad_m)
+        keep &= ~inside
+    return pts[keep]
+
+
+def _points_in_the_way(points: np.ndarray, tcp: np.ndarray, yaw: float, opening_m: float, cfg: Config) -> int:
+    """How many ``points`` lie within POINT_CLEARANCE_M of the open hand at ``tcp`` or its descent
+    from above (``AnalyticDetector.hand_boxes``: the fingers and the hand, swept upwards)."""
+    from ..grasping.analytic import AnalyticDetector, box_distance
+
+    if len(points) == 0:
+        return 0
+    near = points[np.linalg.norm(points[:, :2] - tcp[:2], axis=1) < 0.1]
+    if len(near) == 0:
+        return 0
+    dist = np.min([box_distance(near, c, r, h) for c, r, h in AnalyticDetector(cfg).hand_boxes(tcp, yaw, opening_m)],
+                  axis=0)
+    return int(np.sum(dist < POINT_CLEARANCE_M))
+
+
 def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.ndarray, opening_m: float,
-              approach_height_m: float) -> tuple[float, float]:
+              approach_height_m: float, points: np.ndarray | None = None) -> tuple[float, float]:
     """The yaw of the top-down grasp the arm will use and how high up the cap it holds (``spec``'s
     grip height, m up its axis): the detector's ``yaw_rad`` if the hand fits there (its tips clear
     of the casing, ``casing_grip_height``; the open hand at the grasp clear of the other known
     mushrooms by the collision margin and of the casing by half the fingers' casing clearance; IK
-    at the grasp and the pre-grasp), else the nearest yaw in 15 deg steps that does. Where the
-    casing makes the hand hold higher, the yaws with the lowest grip come first. Each yaw has
+    at the grasp and the pre-grasp; and, given the scan's ``points`` the model does not hold
+    (``unmodelled_points``), fewer than UNMODELLED_MIN_POINTS of them in the way of the fingers
+    and their descent), else the nearest yaw in 15 deg steps that does. Where the casing makes
+    the hand hold higher, the yaws with the lowest grip come first. Each yaw has
     a twin ``yaw + pi`` (a parallel-jaw grasp is symmetric); of the two, the one with the most
     margin to the joint limits (the Panda's last joint spans 5.93 rad, less than a turn). Raises
-    UnreachableError with the reason of the detector's own yaw when none fits."""
+    UnreachableError when none fits, with the first reason of each kind met: a casing too high
+    at some yaws, scan points in the way, no IK, a collision."""
     from ..panda import LIMITS
 
     cfg = model.cfg
     casing_margin = 0.5 * cfg.harvest.finger_casing_clearance_m
     default = grip_height(replace(spec, grip_height_m=None))
-    first_reason = ""
+    reasons: dict[str, str] = {}   # the first reason of each kind, in the order met
+
+    def refuse(kind: str, why: str) -> None:
+        reasons.setdefault(kind, why)
+
     # each step's grip height (a yaw and its twin share the fingers' footprint); the raised ones
     # after those at the band's middle, lowest first: the more of the rim band the plates cover,
     # the better the cap stays in the fingers as it is lifted out of its hollow
@@ -224,7 +271,7 @@ def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.nd
         yaw0 = float(yaw_rad + k * YAW_STEP_RAD)
         height, why = casing_grip_height(spec, model.bed, yaw0, opening_m, cfg)
         if height is None:
-            first_reason = first_reason or why
+            refuse("casing", why)
             continue
         raised = height - default > RAISE_TIE_M
         candidates.append((height if raised else default, order, yaw0, height))
@@ -233,6 +280,12 @@ def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.nd
         for _, _, yaw0, height in sorted(candidates):
             best, best_margin = None, -np.inf
             grasp_tcp = np.asarray(spec.position) + spec.axis * height
+            if points is not None:
+                n_in_way = _points_in_the_way(points, grasp_tcp, yaw0, opening_m, cfg)   # the twin's are the same
+                if n_in_way >= UNMODELLED_MIN_POINTS:
+                    refuse("points", f"the open hand would touch {n_in_way} points of the scan that no detection "
+                                     "explains (a pin or button too small to detect?)")
+                    continue
             for twin in (0.0, np.pi):
                 yaw = float((yaw0 + twin + np.pi) % (2 * np.pi) - np.pi)
                 orn = top_down(grasp_tcp, yaw).orientation
@@ -240,11 +293,11 @@ def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.nd
                     q = model.ik(grasp_tcp, orn, q_seed, restarts=4)
                     model.ik(grasp_tcp + np.array([0.0, 0.0, approach_height_m]), orn, q, restarts=2)
                 except UnreachableError as exc:
-                    first_reason = first_reason or str(exc)
+                    refuse("ik", str(exc))
                     continue
                 hits = model.collisions(q, opening_m, casing_margin_m=casing_margin)
                 if hits:
-                    first_reason = first_reason or f"the open hand at the grasp would touch {', '.join(hits)}"
+                    refuse("collision", f"the open hand at the grasp would touch {', '.join(hits)}")
                     continue
                 margin = float(np.min(np.minimum(q - LIMITS.lower, LIMITS.upper - q)))
                 if margin > best_margin:
@@ -253,7 +306,7 @@ def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.nd
                 return best
     finally:
         model.ignored = set()
-    raise UnreachableError(f"no top-down grasp yaw fits: {first_reason}")
+    raise UnreachableError(f"no top-down grasp yaw fits: {'; '.join(reasons.values())}")
 
 
 def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, grip_N: float,
