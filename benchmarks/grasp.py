@@ -27,7 +27,9 @@ published ``vgn_conv.pth``, never copied into the project) ``vgn_published`` (VG
 and post-processing, ``vgn.VGN_CONVENTION``) and two ablations: ``vgn_published_naive`` (the key
 map only, this project's conventions: the TCP not moved to the finger tips, the voxel centre;
 post-processing as first looked at, threshold 0.9 and VGN's mask) and
-``vgn_published_voxel_centre`` (VGN's TCP, but the grasp at the voxel centre). Also measured: each
+``vgn_published_voxel_centre`` (VGN's TCP, but the grasp at the voxel centre). A checkpoint trained
+on trials opened to the cap (``grasp-data --opening cap``) commands its predicted width plus 1 cm,
+and ``vgn_full_opening`` is the same network commanding the full opening. Also measured: each
 network's forward pass on one 40^3 grid (median of 20 after a warm-up, torch's threads) and the
 whole ``detect`` call of each detector.
 """
@@ -89,10 +91,13 @@ def main() -> None:
     cfg = Config()
     shipped = make_detector("vgn", args.checkpoint, cfg)
     assert isinstance(shipped, VgnDetector)
+    own = shipped.settings   # the checkpoint's post-processing (VgnSettings(), opening by its data)
     detectors: dict[str, object] = {"analytic": make_detector("analytic", cfg=cfg), "vgn": shipped,
                                     f"vgn_threshold_{args.alt_threshold:g}":
-                                        replace(shipped, settings=VgnSettings(threshold=args.alt_threshold)),
-                                    "vgn_free_space_mask": replace(shipped, settings=VgnSettings(inside_vox=0))}
+                                        replace(shipped, settings=replace(own, threshold=args.alt_threshold)),
+                                    "vgn_free_space_mask": replace(shipped, settings=replace(own, inside_vox=0))}
+    if own.opening != "full":   # trained on trials at the cap's opening: also commanded fully open
+        detectors["vgn_full_opening"] = replace(shipped, settings=replace(own, opening="full"))
     published = None
     if args.weights:
         published = make_detector("vgn", cfg=cfg, weights=args.weights)

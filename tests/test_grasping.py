@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,7 @@ from mushroom_harvest.hand import TCP_OFFSET_M, top_down
 from mushroom_harvest.perception.estimate import Detection
 from mushroom_harvest.perception.fusion import Fusion, VgnGrid
 from mushroom_harvest.planning.uproot import grip_point as bed_grip_point
-from mushroom_harvest.scene import Bed, Scene, default_mushroom, single_mushroom_scene
+from mushroom_harvest.scene import Bed, Scene, default_mushroom, generate_bed, single_mushroom_scene
 
 # ----------------------------------------------------------------------------- the grasp value
 
@@ -176,6 +176,10 @@ def test_vgn_detector_reports_grasps_at_voxel_centres_in_the_world() -> None:
     assert len(grasps) == 1
     np.testing.assert_allclose(grasps[0].position, origin + (np.array([20, 21, 9]) + 0.5) * 0.0075)
     assert grasps[0].width == Config().gripper.max_opening_m
+    # trained on trials that opened as the harvest does: the predicted 4 voxels (30 mm) plus 1 cm
+    narrow = VgnDetector(Fixed(NetConfig.scaled(0.1)), Config(),
+                         VgnSettings(sigma_vox=0.0, threshold=0.5, refine_vox=0, opening="width"))
+    assert narrow.detect(fusion, [])[0].width == pytest.approx(4 * 0.0075 + 0.01)
     # a detection outside the cube gets the analytic grasp (the cube cannot see it)
     far = Detection(np.array([0.3, 0.0, 0.05]), np.array([0.0, 0.0, 1.0]), 0.045, 0.02, 0.9, 500)
     grasps = det.detect(fusion, [far])
@@ -351,6 +355,32 @@ def test_data_generation_is_resumable_and_trains(tmp_path: Path) -> None:
     net, record = load_checkpoint(ck)
     assert record["settings"]["width_scale"] == 0.25 and net.cfg == NetConfig.scaled(0.25)
     assert rec["train_labels"] == 8
+
+
+def test_cap_recipe_opens_as_the_harvest_and_old_data_resumes(tmp_path: Path) -> None:
+    """``opening: cap`` opens the trials' hand as the harvest does on the nearest mushroom; a data
+    folder written before the field existed resumes as VGN's (``full``) recipe and refuses ``cap``."""
+    import json
+
+    from mushroom_harvest.grasping.data import trial_opening_m
+    from mushroom_harvest.task import grasp_opening_m
+
+    cfg = Config()
+    scene = generate_bed(3, seed=11, cluster_probability=1.0)
+    near = scene.mushrooms[1]
+    point = near.cap_base_centre + np.array([0.003, 0.0, 0.01])
+    assert trial_opening_m(scene, point, "full", cfg) == cfg.gripper.max_opening_m
+    assert trial_opening_m(scene, point, "cap", cfg) == pytest.approx(grasp_opening_m(near))
+    with pytest.raises(ConfigError, match="--opening"):
+        DataRecipe(opening="half").check()
+    recipe = DataRecipe(scenes=1, points=4, yaws=2, max_mushrooms=3, views=3)
+    old = {k: v for k, v in asdict(recipe).items() if k != "opening"}
+    (tmp_path / "meta.json").write_text(json.dumps({"format": "mushroom-harvest grasp data v1", "recipe": old,
+                                                    "seed": 5}))
+    (tmp_path / "scene_00000.npz").write_bytes(b"")    # present: nothing left to generate
+    assert generate(tmp_path, recipe, seed=5)["skipped"] == 1
+    with pytest.raises(ConfigError, match="another recipe"):
+        generate(tmp_path, replace(recipe, opening="cap"), seed=5)
 
 
 def test_training_settings_are_checked() -> None:

@@ -124,9 +124,12 @@ def grasp_eval_cmd(scene_paths: tuple[str, ...], detector: str, weights: str | N
 @click.option("--trial-dt", type=float, default=0.002, show_default=True,
               help="physics step of the grasp trials (s); 2 ms agrees with 1 ms on 99.5% of trials "
                    "(benchmarks/grasp_trials.py)")
+@click.option("--opening", type=click.Choice(["full", "cap"]), default="full", show_default=True,
+              help="how far the hand opens for a trial: full (VGN's recipe), or cap (as the harvest opens it "
+                   "on the nearest mushroom: its cap plus 1 cm)")
 @click.option("--seed", type=int, default=0, show_default=True)
 def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms: int, workers: int,
-                   ray_address: str | None, trial_dt: float, seed: int) -> None:
+                   ray_address: str | None, trial_dt: float, opening: str, seed: int) -> None:
     """Label grasps by simulated close-and-lift trials on generated beds (VGN's recipe)."""
     from ..parallel import check_ray
     from .data import DataRecipe, generate
@@ -138,7 +141,8 @@ def grasp_data_cmd(out: str, scenes: int, points: int, yaws: int, max_mushrooms:
     n = round(cfg.sim.control_dt_s / trial_dt) if trial_dt > 0 else 0
     if n < 1 or abs(n * trial_dt - cfg.sim.control_dt_s) > 1e-9:
         raise ConfigError(f"--trial-dt = {trial_dt}: must divide the control period {cfg.sim.control_dt_s} s")
-    recipe = DataRecipe(scenes=scenes, points=points, yaws=yaws, max_mushrooms=max_mushrooms, trial_dt_s=trial_dt)
+    recipe = DataRecipe(scenes=scenes, points=points, yaws=yaws, max_mushrooms=max_mushrooms, trial_dt_s=trial_dt,
+                        opening=opening)
     r = generate(out, recipe, seed=seed, workers=workers, cfg=cfg, progress=click.echo, ray=ray_address)
     click.echo(f"{r['generated']} scenes ({r['trials']} trials) generated, {r['skipped']} already present, "
                f"{r['wall_s']:.0f} s")

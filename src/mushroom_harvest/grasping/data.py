@@ -13,7 +13,10 @@ reproducible on its own and the order the workers finish in does not matter):
 4. VGN's grasp for each: approach along the inward normal, the fingers' tips a depth
    ``d ~ U(-0.1 L, 1.1 L)`` past the surface (L the finger length, so the TCP lies
    ``d - (L - TCP_FROM_FINGER_BASE)`` past it), ``yaws`` rotations about the approach in [0, pi),
-   each a simulated trial (``trial.py``) from the same start state with the gripper fully open;
+   each a simulated trial (``trial.py``) from the same start state with the gripper fully open
+   (``opening: full``, VGN's), or (``opening: cap``) opened as the harvest opens it on the
+   mushroom nearest the point in the top view (``task.grasp_opening_m``: its cap plus 1 cm), so
+   that a cap between touching neighbours is labelled for the hand that will grasp it;
 5. VGN's label for the point: success if any yaw succeeded, with the orientation and width of
    the middle of the widest run of successful yaws (circularly: a yaw of pi is the yaw 0 grasp
    with the fingers swapped).
@@ -54,6 +57,7 @@ from ..scene import Scene, generate_bed, scene_from_dict
 from .grasp import Grasp, frame_from_approach
 from .trial import GraspTrialSim
 
+OPENINGS = ("full", "cap")
 MUSHROOM_MIN_HEIGHT_M = 0.012   # cloud points this far above the casing count as mushroom points
 TCP_FROM_FINGER_BASE_M = TCP_OFFSET_M - FINGER_JOINT_Z_M
 
@@ -72,6 +76,7 @@ class DataRecipe:
     views: int = 6
     local_trials: bool = True     # close and lift with only the mushrooms near the grasp (trial.py)
     trial_dt_s: float = 0.002     # the trials' physics step (s): agrees with 1 ms on 99.5% of trials
+    opening: str = "full"         # full: the hand fully open (VGN); cap: the nearest cap plus 1 cm
 
     def check(self) -> None:
         for name in ("scenes", "max_mushrooms", "points", "yaws", "views"):
@@ -80,6 +85,8 @@ class DataRecipe:
         for name in ("single_fraction", "mushroom_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"grasp-data: {name} = {getattr(self, name)}: must be in [0, 1]")
+        if self.opening not in OPENINGS:
+            raise ConfigError(f"grasp-data: --opening = {self.opening!r}: must be one of {', '.join(OPENINGS)}")
 
 
 def scene_path(root: Path, k: int) -> Path:
@@ -113,6 +120,17 @@ def sample_points(points: np.ndarray, normals: np.ndarray, casing_z: float, coun
         idx.append(int(pool[rng.integers(len(pool))]))
     idx_arr = np.asarray(idx, dtype=int)
     return points[idx_arr], normals[idx_arr]
+
+
+def trial_opening_m(scene: Scene, point: np.ndarray, opening: str, cfg: Config) -> float:
+    """How far the hand opens for the trials at surface ``point``: fully (``full``), or as the
+    harvest opens it on the mushroom whose cap centre lies nearest in the top view (``cap``)."""
+    if opening == "full" or not scene.mushrooms:
+        return cfg.gripper.max_opening_m
+    from ..task import grasp_opening_m
+
+    nearest = min(scene.mushrooms, key=lambda m: float(np.linalg.norm(m.cap_base_centre[:2] - point[:2])))
+    return float(min(grasp_opening_m(nearest), cfg.gripper.max_opening_m))
 
 
 def widest_run_middle(success: np.ndarray) -> int | None:
@@ -168,7 +186,8 @@ def _label_scene(k: int, recipe: DataRecipe, seed: int, cfg: Config) -> tuple[di
             depth = rng.uniform(-recipe.depth_eps * finger, (1.0 + recipe.depth_eps) * finger)
             tcp = p - n * (depth - (finger - TCP_FROM_FINGER_BASE_M))
             frames = [frame_from_approach(-n, yaw) for yaw in yaws]
-            res = [trials.run(Grasp(tcp, f.as_quat(), cfg.gripper.max_opening_m, 1.0)) for f in frames]
+            opening = trial_opening_m(scene, p, recipe.opening, cfg)
+            res = [trials.run(Grasp(tcp, f.as_quat(), opening, 1.0)) for f in frames]
             ok = np.array([r.success for r in res])
             best = widest_run_middle(ok)
             choice = 0 if best is None else best
@@ -226,7 +245,8 @@ def generate(root: str | Path, recipe: DataRecipe, seed: int = 0, workers: int =
     meta_path = out / "meta.json"
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
-        same = {k: v for k, v in old.get("recipe", {}).items() if k != "scenes"} == \
+        old_recipe = {**asdict(DataRecipe()), "opening": "full", **old.get("recipe", {})}   # older files: VGN's
+        same = {k: v for k, v in old_recipe.items() if k != "scenes"} == \
             {k: v for k, v in meta["recipe"].items() if k != "scenes"} and old.get("seed") == seed
         if not same:
             raise ConfigError(f"{meta_path}: made with another recipe or seed ({old.get('recipe')}, seed "

@@ -40,6 +40,7 @@ of ``batch_scenes`` grids gives ``batch_scenes * points`` labels for the price o
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
@@ -314,7 +315,10 @@ def train(data_dir: str | Path, out: str | Path, settings: TrainSettings,
             progress(" ".join(f"{k} {v:.4g}" for k, v in row.items()))
     assert best is not None
     net.load_state_dict(best[1])
+    meta = Path(data_dir) / "meta.json"
+    recipe = json.loads(meta.read_text()).get("recipe", {}) if meta.is_file() else {}
     record = {"settings": asdict(settings), "data_dir": str(data_dir), "scenes": len(data),
+              "opening": recipe.get("opening", "full"),
               "train_scenes": len(train_s), "val_scenes": len(val_s), "train_labels": len(labels),
               "train_positives": int(n_pos), "parameters": parameter_count(net), "best_epoch": best[2],
               "wall_s": time.perf_counter() - t0, "torch": str(torch.__version__),

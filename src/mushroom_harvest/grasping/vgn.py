@@ -111,7 +111,10 @@ class VgnSettings:
     Where they differ from VGN's and why: ``threshold`` 0.5, not 0.9 (this network is trained
     with each class weighted to half the loss, so 0.5 is where it rates success and failure
     alike; its peaks on caps lie at 0.7-0.8, and VGN's 0.9 leaves no grasp on most beds);
-    ``refine_vox`` 1 (below); ``inside_vox`` 4 (``grasp_mask``: the TCP lies inside the cap)."""
+    ``refine_vox`` 1 (below); ``inside_vox`` 4 (``grasp_mask``: the TCP lies inside the cap).
+    ``opening``: a network trained on data whose trials opened the hand as the harvest does
+    (``grasp-data --opening cap``) gets ``width``: each grasp opens to its predicted width plus the
+    harvest's 1 cm (``task.GRASP_CLEARANCE_M``), as its trials did."""
 
     sigma_vox: float = 1.0
     threshold: float = 0.5
@@ -121,6 +124,7 @@ class VgnSettings:
     refine_vox: int = 1
     outside: str = "analytic"       # "analytic" | "skip"
     inside_vox: int = 4             # the mask reaches this far into surfaces (0: VGN's free space only)
+    opening: str = "full"           # "full": the hand opens fully (VGN); "width": predicted width + 1 cm
 
     @staticmethod
     def vgn(**changes: object) -> VgnSettings:
@@ -199,7 +203,8 @@ class VgnDetector:
         net, record, layout = load_weights(SHIPPED_CHECKPOINT if path is None else path, device)
         if layout == LAYOUT_VGN:
             return cls(net, cfg or Config(), settings or VgnSettings.vgn(), device, record, VGN_CONVENTION)
-        return cls(net, cfg or Config(), settings or VgnSettings(), device, record, PROJECT_CONVENTION)
+        opening = "width" if record.get("opening") == "cap" else "full"
+        return cls(net, cfg or Config(), settings or VgnSettings(opening=opening), device, record, PROJECT_CONVENTION)
 
     def volumes(self, fusion: Fusion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Processed quality, raw quaternions and widths (voxels) for the fused grid."""
@@ -212,8 +217,10 @@ class VgnDetector:
         qual, rot, width = predict(self.net, g.grid, self.device)
         return process(g.grid, qual, width, g.voxel_m, self.settings), rot, width
 
-    def grasp_at(self, fusion: Fusion, qual: np.ndarray, rot: np.ndarray, idx: np.ndarray) -> Grasp:
-        """The grasp of voxel ``idx`` in the world frame and this project's TCP convention."""
+    def grasp_at(self, fusion: Fusion, qual: np.ndarray, rot: np.ndarray, idx: np.ndarray,
+                 width_vox: np.ndarray | None = None) -> Grasp:
+        """The grasp of voxel ``idx`` in the world frame and this project's TCP convention; its
+        opening the hand's full one, or (``settings.opening`` width) the predicted width there plus 1 cm."""
         g, s, c = fusion.vgn, self.settings, self.convention
         res = g.grid.shape[0]
         q = rot[:, idx[0], idx[1], idx[2]]
@@ -226,14 +233,19 @@ class VgnDetector:
             wts = block[block > 0.0]
             point = np.asarray(g.origin) + ((ii + c.voxel_anchor) * wts[:, None]).sum(0) / wts.sum() * g.voxel_m
         tcp = point + c.tcp_shift_m(self.cfg) * Rotation.from_quat(q).apply([0.0, 0.0, 1.0])
-        return Grasp(tcp, q, self.cfg.gripper.max_opening_m, float(qual[tuple(idx)]))
+        opening = self.cfg.gripper.max_opening_m
+        if s.opening == "width" and width_vox is not None:
+            from ..task import GRASP_CLEARANCE_M
+
+            opening = float(min(width_vox[tuple(idx)] * g.voxel_m + GRASP_CLEARANCE_M, opening))
+        return Grasp(tcp, q, opening, float(qual[tuple(idx)]))
 
     def detect(self, fusion: Fusion, detections: Sequence[Detection]) -> list[Grasp]:
         """Ranked grasps (world frame), best first."""
         g, s = fusion.vgn, self.settings
-        qual, rot, _ = self.volumes(fusion)
+        qual, rot, width = self.volumes(fusion)
         res = g.grid.shape[0]
-        grasps = [self.grasp_at(fusion, qual, rot, idx) for idx in select(qual, s)]
+        grasps = [self.grasp_at(fusion, qual, rot, idx, width) for idx in select(qual, s)]
         if s.outside == "analytic":
             lo = np.asarray(g.origin)
             hi = lo + res * g.voxel_m
