@@ -1,7 +1,7 @@
 """Grasping a cap near a rough casing: the hand held higher up the rim where the casing stands close
 under the fingers (``motion.pick.casing_grip_height``, ``grasp_yaw``), the grip height's way into
-the master (``MushroomSpec.grip_height_m``), the vertical lift off a casing, and the selective
-counts summed over beds (``evaluate.selective_totals``)."""
+the master (``MushroomSpec.grip_height_m``), scan points no detection explains, pins at rest, and
+the selective counts summed over beds (``evaluate.selective_totals``)."""
 
 from __future__ import annotations
 
@@ -91,16 +91,6 @@ def test_grasp_yaw_prefers_the_lowest_grip():
     assert height == pytest.approx(off_step, abs=1e-4)
     close_dir = np.array([-np.sin(yaw), np.cos(yaw)])
     assert abs(close_dir[1]) > 0.95
-
-
-def test_vertical_lift_ignores_the_casing_only():
-    bed = _bed()
-    with _model(bed) as model:
-        tcp = np.asarray(SUNK.position) + SUNK.axis * grip_height(SUNK)
-        q = model.ik(tcp, top_down(tcp, 0.0).orientation, None, restarts=4)
-        hits = model.collisions(q, grasp_opening_m(SUNK), 0.0)
-        assert "hand-casing" in hits
-        assert "hand-casing" not in model.collisions(q, grasp_opening_m(SUNK), 0.0, ignore=("hand-casing",))
 
 
 def test_grip_height_travels_with_the_spec():

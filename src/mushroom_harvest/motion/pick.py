@@ -113,9 +113,9 @@ def _no_jumps(path: np.ndarray, what: str) -> None:
 
 def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.ndarray, orientation: np.ndarray,
                    cfg: Config, opening_m: float | None, what: str, margin_m: float | None = None,
-                   casing_margin_m: float | None = None, ignore: tuple[str, ...] = ()) -> Segment:
+                   casing_margin_m: float | None = None) -> Segment:
     """A straight TCP line at fixed orientation, IK-tracked from ``q0``, collision-checked (``margin_m``;
-    ``casing_margin_m`` from the casing, default the same; not the pairs in ``ignore``) and timed."""
+    ``casing_margin_m`` from the casing, default the same) and timed."""
     length = float(np.linalg.norm(end - start))
     n = max(2, int(np.ceil(length / CARTESIAN_STEP_M)) + 1)
     qs = [q0]
@@ -124,7 +124,7 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
     path = np.array(qs)
     _no_jumps(path, what)
     for q in path[:: max(1, n // 20)]:
-        hits = model.collisions(q, opening_m, margin_m, casing_margin_m, ignore)
+        hits = model.collisions(q, opening_m, margin_m, casing_margin_m)
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
@@ -322,12 +322,10 @@ def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q:
     lift_p = np.array([end_p[0], end_p[1], lift_z])
     model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
     model.ignored = {target.id}
-    # it starts where the plan left the hand, next to the neighbours: contact-free is the test. Not
-    # with the casing: a plan may end with a finger resting on it (a sunk cap's hollow, a bend that
-    # ran out of time low), and a hand moving straight up cannot run into a height field, which
-    # has no overhang; the arm's links are still checked against it
-    segments = [cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0,
-                               ignore=("hand-casing",))]
+    # it starts where the plan left the hand, next to the neighbours: contact-free is the test (also
+    # with the casing: a plan that ends with a finger on it is refused and re-planned; letting such
+    # a lift go, tried once, lost a cap on a flat bed that the re-plan harvested)
+    segments = [cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0)]
     model.carry(target)
     hold = max(grip_N, h.carry_grip_N)
     segments[-1].grip_N = np.full(len(segments[-1].t), hold)

@@ -181,10 +181,9 @@ class ArmModel:
 
     # -- collisions
     def collisions(self, q: np.ndarray, opening_m: float | None = None, margin_m: float | None = None,
-                   casing_margin_m: float | None = None, ignore: tuple[str, ...] = ()) -> list[str]:
+                   casing_margin_m: float | None = None) -> list[str]:
         """What the arm, the hand or the carried mushroom at ``q`` comes within ``margin_m`` of
-        (``casing_margin_m`` of the casing; default ``margin_m``), as ``mover-obstacle`` pairs;
-        the pairs named in ``ignore`` (e.g. ``"hand-casing"``) are not checked."""
+        (``casing_margin_m`` of the casing; default ``margin_m``), as ``mover-obstacle`` pairs."""
         self.checks += 1
         margin = self.cfg.harvest.collision_margin_m if margin_m is None else margin_m
         casing_margin = margin if casing_margin_m is None else casing_margin_m
@@ -197,7 +196,7 @@ class ArmModel:
                                                  if i not in self.ignored]
         for name, mover in movers:
             for oname, obstacle in obstacles:
-                if (name == "payload" and oname == "casing") or f"{name}-{oname}" in ignore:
+                if name == "payload" and oname == "casing":
                     continue
                 pts = self.p.getClosestPoints(mover.uid, obstacle.uid,
                                               casing_margin if oname == "casing" else margin)
