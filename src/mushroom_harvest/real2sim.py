@@ -26,9 +26,10 @@ from .scene import Bed, MushroomSpec, Scene
 
 STEM_RATIO = 0.34
 STEM_DIAMETER_M = (0.010, 0.020)
-#: the shortest stem a master mushroom gets (m): the stem's contact shape starts
-#: ``sim.stem_contact_gap_m`` (4 mm) up from the root, so no mushroom model is shorter. (It was
-#: 10 mm, which never bound on flat beds but put a sunk cap's root 5-7 mm too deep in the master.)
+#: the shortest stem a master mushroom gets (m): the default ``sim.stem_contact_gap_m``, where
+#: the stem's contact shape starts, and the least visible stem of the generator's partly sunk caps
+#: (``scene.MIN_SUNK_STEM_M``). It was 10 mm, which never bound on flat beds but put a sunk cap's
+#: root 5-7 mm too deep in the master.
 MIN_STEM_HEIGHT_M = 0.004
 ROOT_ROUNDS = 4        # fixed-point rounds that put a root on a rough perceived casing
 
