@@ -706,9 +706,10 @@ class HarvestLoop:
                 pick.status, pick.reason = "unreachable", str(exc)
                 return None
             master = scene_from_detections(choice.dets, bed, index, yaw)
+            raised_m = grip_m - grip_height(master.mushrooms[index])
             pick.hold = {"yaw_deg": round(float(np.degrees(yaw)), 2), "grip_height_m": round(grip_m, 6),
-                         "raised_mm": round((grip_m - grip_height(master.mushrooms[index])) * 1e3, 2)}
-            if abs(grip_m - grip_height(master.mushrooms[index])) > 1e-9:   # raised above a rough casing
+                         "raised_mm": round(raised_m * 1e3, 2)}
+            if abs(raised_m) > 1e-9:   # raised above a rough casing
                 raised = replace(master.mushrooms[index], grip_height_m=grip_m)
                 master = Scene(master.bed, tuple(raised if i == index else m for i, m in enumerate(master.mushrooms)))
             master = fragile_neighbours(master, index, cfg)
