@@ -188,6 +188,37 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           timeout=120)
 
 
+def test_a_cap_released_over_the_bin_is_in_it_while_it_still_falls() -> None:
+    """The judge looks at a pick right after the drop's wait, when a cap let go 0.2 m above the bin
+    is still in the air: falling inside the walls it counts as in the bin (and lands there); one
+    falling beside the bin, or held still above it, does not."""
+    from mushroom_harvest.robot.world import RealWorld
+
+    bed = generate_bed(1, 4)
+    with RealWorld(bed, CFG) as world, world.judging():
+        m = world.sim.mushrooms[0]
+        m.detach()
+        p = world.world.p
+        mid = m.spec.id
+
+        def release(offset_m: tuple[float, float, float]) -> None:
+            p.resetBasePositionAndOrientation(m.body.uid, (world.bin_centre + offset_m).tolist(), [0, 0, 0, 1])
+            p.resetBaseVelocity(m.body.uid, [0, 0, 0], [0, 0, 0])
+
+        release((0.0, 0.0, 0.2))
+        assert not world.in_bin(mid)          # at rest 0.2 m above the bin: not yet in it
+        world.sim.settle(0.1)
+        assert world.in_bin(mid)              # falling into it
+        world.sim.settle(0.6)
+        assert world.in_bin(mid)              # and there it lies
+        assert m.apex()[2] < world.bin_centre[2] + 0.05
+        release((0.0, 0.09, 0.2))             # over the wall's far side: falls beside the bin
+        world.sim.settle(0.1)
+        assert not world.in_bin(mid)
+        world.sim.settle(0.6)
+        assert not world.in_bin(mid)
+
+
 def test_cli_rejects_bad_input_in_one_line(tmp_path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("bed: {size: [0.3]}\nmushrooms: []\n")

@@ -42,6 +42,8 @@ from .executor import ExecutionLog, Sensed
 BIN_HALF_M = 0.07
 MIN_CAP_FRICTION = 0.01   # the floor of any drawn or worst-case cap friction
 BIN_WALL_M = 0.05
+BIN_ABOVE_WALL_M = 0.05   # a mushroom at rest this far above the bin's walls still counts as in it
+FALLING_M_S = 0.05        # a released cap sinking faster than this is falling (``RealWorld.in_bin``)
 BIN_RGBA = (0.2, 0.45, 0.7, 1.0)
 GRAVITY_M_S2 = 9.81
 MATERIAL_KEYS = ("young_modulus_Pa", "yield_stress_Pa", "cap_lateral_friction")
@@ -256,10 +258,24 @@ class RealWorld:
         return self.sim.mushroom(mushroom_id).attached
 
     def in_bin(self, mushroom_id: int) -> bool:
+        """Whether the mushroom is in the bin: its apex inside the walls and below their top (plus
+        BIN_ABOVE_WALL_M), or released over the bin and still falling into it. The judge looks
+        right after a pick's drop, and a cap the hand lets go 0.2 m above the bin is still in the
+        air then (it lands about 0.1 s after the drop's ``harvest.drop_wait_s`` of 0.3 s): falling
+        with its whole cap inside the walls, nothing but the bin is under it."""
         self._truth("whether a mushroom is in the bin")
-        p = self.sim.mushroom(mushroom_id).apex()
+        m = self.sim.mushroom(mushroom_id)
+        p = m.apex()
         d = np.abs(p[:2] - self.bin_centre[:2])
-        return bool((d < BIN_HALF_M).all() and p[2] < self.bin_centre[2] + BIN_WALL_M + 0.05)
+        if not (d < BIN_HALF_M).all():
+            return False
+        if p[2] < self.bin_centre[2] + BIN_WALL_M + BIN_ABOVE_WALL_M:
+            return True
+        if m.attached or (d + m.spec.cap_diameter / 2.0 >= BIN_HALF_M).any():
+            return False
+        p_ = self.world.p
+        falling = p_.getLinkState(m.body.uid, CAP_LINK, computeLinkVelocity=1)[6][2] < -FALLING_M_S
+        return bool(falling and not p_.getContactPoints(bodyA=m.body.uid, bodyB=self.gripper.body.uid))
 
     def apex_shift_mm(self, mushroom_id: int) -> float:
         self._truth("how far a mushroom moved")
