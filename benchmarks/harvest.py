@@ -7,7 +7,7 @@ force on a cap above f_safe at any physics step). Writes the aggregates beside t
 
     .venv/bin/python benchmarks/harvest.py [--singles 20] [--clusters 4] [--samples 60] [--seed 0]
         [--engine pybullet|mujoco] [--world-spread 1.0] [--outside 0] [--uproot open-loop|closed-loop]
-        [--rough 0] [--pins 8] [--out benchmarks/results/harvest.json]
+        [--rough 0] [--pins 8] [--set SECTION.KEY=VALUE ...] [--out benchmarks/results/harvest.json]
 
 ``--engine`` picks the planner's engine; the real world is always PyBullet's Panda, and the beds
 depend on the seed alone, so two runs with the same seed and another engine are the same beds.
@@ -30,7 +30,7 @@ import json
 import time
 from pathlib import Path
 
-from mushroom_harvest.config import Config
+from mushroom_harvest.config import Config, with_settings
 from mushroom_harvest.evaluate import aggregate, evaluate_beds, run_harvest
 from mushroom_harvest.scene import Scene, generate_bed
 
@@ -92,9 +92,12 @@ def main() -> None:
                     help="harvest.uproot_control: replay the plan, or re-plan every control period")
     ap.add_argument("--rough", type=int, default=0, help="rough beds with pins, harvested selectively")
     ap.add_argument("--pins", type=int, default=8, help="pins and small buttons on each rough bed")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override one configuration value (repeatable), as the CLI's --set")
     ap.add_argument("--out", default="benchmarks/results/harvest.json")
     args = ap.parse_args()
     cfg = Config() if args.engine is None else Config().replace(mppi={"engine": args.engine})
+    cfg = with_settings(cfg, args.set)
     h = cfg.harvest
     cfg = cfg.replace(harvest={"uproot_control": args.uproot,
                                "world_stiffness_spread": h.stiffness_spread * args.world_spread,
@@ -105,7 +108,7 @@ def main() -> None:
     # per-bed run folders and reports (not committed)
     runs = Path("runs") / "benchmark_harvest" / Path(args.out).stem / f"seed{args.seed}"
     t0 = time.perf_counter()
-    result = {"config": {"engine": cfg.mppi.engine, "samples": cfg.mppi.samples,
+    result = {"config": {"settings": args.set, "engine": cfg.mppi.engine, "samples": cfg.mppi.samples,
                          "horizon": cfg.mppi.horizon,
                          "after_detach": [cfg.mppi.samples_after_detach, cfg.mppi.horizon_after_detach],
                          "plan_yield_factor": cfg.harvest.plan_yield_factor, "detector": cfg.harvest.detector,

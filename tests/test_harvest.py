@@ -143,6 +143,28 @@ def test_the_master_is_the_worst_case_of_the_identified_spread() -> None:
     assert tgt.cap_lateral_friction <= min(t.cap_lateral_friction for t in truths)
 
 
+@pytest.mark.slow
+def test_the_loops_plan_grips_a_large_cap_under_its_force_margin() -> None:
+    """The demo's 54 mm cap needs a squeeze near f_safe; planned for the real world (whose 1 ms
+    contact transients rise ~20% above a steady squeeze) its grip stays under
+    ``harvest.plan_force_margin`` f_safe and the plan still tears the root out, where the paper's
+    threshold (f_safe itself) lets the grip climb above that margin."""
+    from mushroom_harvest.evaluate import demo_scene
+    from mushroom_harvest.pipeline import fragile_neighbours, planning_config
+    from mushroom_harvest.planning.planner import plan_uprooting
+
+    bed = demo_scene()
+    large = max(range(len(bed.mushrooms)), key=lambda i: bed.mushrooms[i].cap_diameter)
+    assert bed.mushrooms[large].cap_diameter > 0.05
+    master = fragile_neighbours(bed, bed.mushrooms[large].id, CFG)
+    margin_N = CFG.harvest.plan_force_margin * CFG.gripper.f_safe_N
+    loop = plan_uprooting(master, large, planning_config(CFG), seed=0, workers=1)
+    paper = plan_uprooting(master, large, planning_config(CFG).replace(cost={"force_margin": 1.0}), seed=0, workers=1)
+    assert loop.detached and paper.detached
+    assert loop.peak_grip_force_N <= 1.02 * margin_N
+    assert paper.peak_grip_force_N > 1.02 * margin_N
+
+
 def test_a_loose_mushroom_is_judged_as_itself_until_it_is_in_the_bin() -> None:
     """A root that failed on a pick whose mushroom then fell from the hand leaves it lying in the
     bed; the camera sees it and a later pick may bin it. The judge must name it (not "no mushroom

@@ -178,6 +178,9 @@ class CostConfig:
     w_grip: float = _field(
         0.0, "weight per newton of total grip force *inside* the safe limit (eq. 6 as printed; 0: off, "
              "the text's reading)", 0.0, 1e6, lo_open=False)
+    force_margin: float = _field(
+        1.0, "C_force penalises the grip above this share of f_safe (1: f_safe itself, the paper's eq. 6); the "
+             "harvesting loop plans with harvest.plan_force_margin instead", 0.0, 1.0)
     force_measure: str = _field(
         "contact_and_command", "what C_force reads: 'contact' (the fingers' measured normal force, the paper's) or "
         "'contact_and_command' (the larger of it and the commanded squeeze: in the master a cap that slips partly "
@@ -446,6 +449,10 @@ class HarvestConfig:
     plan_yield_factor: float = _field(
         1.5, "robust planning: the master's S_y is the configured one times this, so that a plan tears out the "
              "strongest, softest root of the spread: (1 + yield_spread) / (1 - stiffness_spread) = 1.5", 0.0, 10.0)
+    plan_force_margin: float = _field(
+        0.8, "robust planning: the loop's plans keep the grip under this share of f_safe (the planner's "
+             "cost.force_margin): the real world's 1 ms contact transients rise up to ~0.6 N (~20%) above a "
+             "steady squeeze, and the judge counts a bruise at any step above f_safe", 0.0, 1.0)
     retry_yield_gain: float = _field(
         1.3, "a retry at a mushroom whose root held plans against an S_y this much higher again", 1.0, 10.0,
         lo_open=False)
@@ -674,6 +681,16 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
     for key in reversed(parts[1:]):
         value = {key: value}
     return parts[0], value
+
+
+def with_settings(cfg: Config, texts: Sequence[str]) -> Config:
+    """``cfg`` with ``--set section.key=value`` overrides applied (a bad one: one ConfigError line)."""
+    if not texts:
+        return cfg
+    try:
+        return cfg.replace(**_merged([parse_setting(t) for t in texts]))
+    except ConfigError as exc:
+        raise ConfigError(f"--set {' --set '.join(texts)}: {str(exc).removeprefix('config: ')}") from None
 
 
 @contextlib.contextmanager

@@ -983,14 +983,18 @@ def planning_config(cfg: Config, held: int = 0) -> Config:
     also held plans made for the identified S_y), a stronger one again for each earlier pick at
     this place whose root held (``retry_yield_gain``), and the most slippery cap
     (``- friction_spread``): a plan that tears that root out and holds that cap on the way up
-    should do so for the mushrooms the spread draws."""
+    should do so for the mushrooms the spread draws. Its grip stays under
+    ``harvest.plan_force_margin`` f_safe (C_force's threshold, ``cost.force_margin``): executed in
+    the real world, a squeeze rises for a 1 ms step up to ~20% above its command (a root that
+    fails, a contact that comes or goes), and the judge counts a bruise at any step above f_safe."""
     from .robot.world import MIN_CAP_FRICTION
 
     h = cfg.harvest
     factor = h.plan_yield_factor * h.retry_yield_gain ** held
     return cfg.replace(mushroom={
         "yield_stress_Pa": cfg.mushroom.yield_stress_Pa * factor,
-        "cap_lateral_friction": max(MIN_CAP_FRICTION, cfg.mushroom.cap_lateral_friction - h.friction_spread)})
+        "cap_lateral_friction": max(MIN_CAP_FRICTION, cfg.mushroom.cap_lateral_friction - h.friction_spread)},
+        cost={"force_margin": h.plan_force_margin})
 
 
 def fragile_neighbours(master: Scene, target_id: int, cfg: Config) -> Scene:

@@ -106,7 +106,8 @@ def start_grip_N(spec: MushroomSpec, cfg: Config) -> float:
 
     Derived: the grip that holds the mushroom's weight with ``initial_grip_safety`` at the cap
     friction ``initial_grip_friction`` (0.3), ``F0 = s m g / mu`` (total normal force of two
-    fingers whose friction carries the weight), at most f_safe; it is what a gripper closes with
+    fingers whose friction carries the weight), at most the planner's own force limit
+    (``cost.force_margin`` f_safe, where C_force starts); it is what a gripper closes with
     before it knows how the root will give way. Any squeeze beyond it is the plan's choice.
     It depends on the mushroom, never on the case: A (mu 1.0) and B (0.3) start alike. A fixed
     2 N start (the earlier default) already let friction carry half of a 38 mm root's strength at
@@ -118,7 +119,7 @@ def start_grip_N(spec: MushroomSpec, cfg: Config) -> float:
         return float(m.initial_grip_N)
     mass = spec.mass_properties(spec.material_config(cfg.mushroom)).mass_kg
     hold = m.initial_grip_safety * mass * cfg.sim.gravity_m_s2 / m.initial_grip_friction
-    return float(min(hold, cfg.gripper.f_safe_N))
+    return float(min(hold, cfg.cost.force_margin * cfg.gripper.f_safe_N))
 
 
 def grip_height(spec: MushroomSpec) -> float:
@@ -179,7 +180,7 @@ def _c_force(q: np.ndarray, ctx: CostContext) -> np.ndarray:
     grip = q[..., Q["grip_N"]]
     if c.force_measure == "contact_and_command":
         grip = np.maximum(grip, q[..., Q["grip_cmd_N"]])
-    return np.where(grip > ctx.cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
+    return np.where(grip > c.force_margin * ctx.cfg.gripper.f_safe_N, c.w_force * grip, c.w_grip * grip)
 
 
 def _c_stress(q: np.ndarray, ctx: CostContext) -> np.ndarray:
