@@ -450,9 +450,11 @@ class HarvestConfig:
         1.5, "robust planning: the master's S_y is the configured one times this, so that a plan tears out the "
              "strongest, softest root of the spread: (1 + yield_spread) / (1 - stiffness_spread) = 1.5", 0.0, 10.0)
     plan_force_margin: float = _field(
-        0.8, "robust planning: the loop's plans keep the grip under this share of f_safe (the planner's "
-             "cost.force_margin): the real world's 1 ms contact transients rise up to ~0.6 N (~20%) above a "
-             "steady squeeze, and the judge counts a bruise at any step above f_safe", 0.0, 1.0)
+        0.85, "robust planning: the loop's plans keep the grip under this share of f_safe (the planner's "
+             "cost.force_margin; the start grip too): the real world's 1 ms contact transients rise up to "
+             "~20% above a steady squeeze, and the judge counts a bruise at any step above f_safe; at 0.8 "
+             "the demo's 54 mm cap started at 2.4 N instead of its 2.49 N and slipped out in the lift",
+        0.0, 1.0)
     retry_yield_gain: float = _field(
         1.3, "a retry at a mushroom whose root held plans against an S_y this much higher again", 1.0, 10.0,
         lo_open=False)
