@@ -318,6 +318,20 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     made = json.loads((run / "run.json").read_text())
     assert made["status"] == "completed" and made["previous"][0]["status"] == "stopped"
     assert made["config"] == made["previous"][0]["config"]   # the resume ran with the record's configuration
+    # redo-pick: the last pick again, in a fresh world that replays the ones before it; a judge-only
+    # setting must reach the redo's configuration and leave the pick as it was
+    last = done["picks"]
+    assert last >= 2
+    r = subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", "redo-pick", str(run), "--pick", str(last),
+                        "--out", str(tmp_path / "redo"), "--workers", "1", "--set", "harvest.disturbed_mm=4"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    redone = json.loads((tmp_path / "redo" / "summary.json").read_text())["pick_log"]
+    assert len(redone) == last and redone[:last - 1] == done["pick_log"][:last - 1]
+    for key in ("true_id", "status", "hold"):
+        assert redone[-1][key] == done["pick_log"][last - 1][key]
+    assert json.loads((tmp_path / "redo" / "resume.json").read_text())["config"]["harvest"]["disturbed_mm"] == 4
+    assert f"pick {last} as recorded: {done['pick_log'][last - 1]['status']}" in r.stdout
 
 
 def test_a_stop_mid_pick_keeps_the_last_finished_picks_resume_record(tmp_path) -> None:

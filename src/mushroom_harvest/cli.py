@@ -174,10 +174,11 @@ cli.add_command(grasp_eval_cmd)
 cli.add_command(grasp_data_cmd)
 cli.add_command(train_vgn_cmd)
 
-from .harvest_commands import eval_cmd, harvest_cmd  # noqa: E402
+from .harvest_commands import eval_cmd, harvest_cmd, redo_pick_cmd  # noqa: E402
 
 cli.add_command(harvest_cmd)
 cli.add_command(eval_cmd)
+cli.add_command(redo_pick_cmd)
 
 from .perception.detect import detect_cmd  # noqa: E402
 

@@ -727,6 +727,11 @@ def _merged(parsed: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     return out
 
 
+def with_active_settings(cfg: Config) -> Config:
+    """``cfg`` with the running command's ``--set`` overrides (``settings``) applied on top."""
+    return cfg.replace(**_merged(_SETTINGS)) if _SETTINGS else cfg
+
+
 def active_settings() -> list[tuple[str, dict[str, Any]]]:
     """The running command's ``--set`` overrides (empty outside a ``settings`` block)."""
     return list(_SETTINGS)

@@ -125,6 +125,33 @@ def harvest_cmd(scene_path: str | None, video: bool, seed: int, samples: int | N
     echo_summary(summary, out)
 
 
+@click.command("redo-pick")
+@click.argument("run", type=click.Path(file_okay=False, exists=True))
+@click.option("--pick", "pick_no", type=click.IntRange(1, 100000), required=True,
+              help="the pick to run again (pick_NN's number, from 1)")
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="folder for the redone run")
+@click.option("--workers", type=click.IntRange(0, 256), default=None, help="rollout workers (default: config)")
+def redo_pick_cmd(run: str, pick_no: int, out: str, workers: int | None) -> None:
+    """Run one pick of a recorded harvest run again: a fresh world with the picks before it replayed
+    as they ran, the loop's record of attempts as they left it, then that pick with the run's bed,
+    seed and configuration and any --set overrides (e.g. --set harvest.plan_force_margin=0.8).
+    Without overrides it is the recorded pick again; with them, what they change in it."""
+    from .pipeline import redo_pick
+
+    recorded, redone = redo_pick(Path(run), pick_no - 1, Path(out), workers=workers,
+                                 progress=lambda msg: click.echo(msg, err=True))
+
+    def line(p: dict[str, Any]) -> str:
+        plan = p.get("plan") or {}
+        why = f" ({p['reason']})" if p.get("reason") else ""
+        return (f"{p['status']}{why}; peak grip {p['peak_grip_force_N']:.2f} N"
+                + (f"; the plan reached its goal: {plan['reached_goal']}" if plan else ""))
+
+    click.echo(f"pick {pick_no} as recorded: {line(recorded)}")
+    click.echo(f"pick {pick_no} redone:      " + (line(redone) if redone else "not made (the loop ended before it)"))
+    click.echo(f"wrote {out}/summary.json, report.html")
+
+
 def _rrd(path: str | None) -> Path | None:
     if path is None:
         return None

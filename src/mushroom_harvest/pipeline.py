@@ -50,7 +50,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -299,6 +299,57 @@ def resume_harvest(out: Path, progress: Progress | None = None, workers: int | N
                    workers=workers, resume=True, rerun=rerun)
 
 
+LOOP_STATE_FILE = "loop_state.json"   # pick_NN/: the loop's record of attempts as that pick left it
+LOOP_STATE_KEYS = ("tried", "held_at", "pending", "apexes_after", "sim_time_s", "wall_s")
+
+
+def redo_pick(run: Path, index: int, out: Path, settings: Sequence[str] = (), progress: Progress | None = None,
+              workers: int | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run pick ``index`` (0-based) of the harvest run recorded in ``run`` again, into ``out``: a
+    fresh real world into which the picks before it are replayed as they ran (their executed
+    motions, checked against where they left the bed), the loop's record of attempts as they left
+    it (``pick_NN/loop_state.json``), then that one pick with the run's bed, seed and configuration
+    and ``settings`` (``--set`` overrides), as the loop would have made it. With no settings it is
+    the recorded pick again; with some, what they change in it (a debugging tool: how a change
+    would have done on the pick a run lost). Returns the recorded pick and the redone one, as
+    their pick-log entries (the redone one None where the loop ended before it)."""
+    import shutil
+
+    from .config import with_active_settings, with_settings
+
+    record = read_resume(run)
+    picks = record["picks"]
+    if not 0 <= index < len(picks):
+        raise ConfigError(f"{run}: pick {index + 1} is not in the record (it has picks 1-{len(picks)})")
+    if Path(out).resolve() == Path(run).resolve():
+        raise ConfigError(f"--out {out}: must not be the recorded run's folder")
+    scene = scene_from_dict(record["scene"], where=f"{run}/{RESUME_FILE}: scene")
+    cfg = Config.from_dict(record["config"], where=f"{run}/{RESUME_FILE}: config")
+    cfg = with_active_settings(with_settings(cfg.replace(harvest={"max_picks": index + 1}), settings))
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    if index == 0:
+        harvest(scene, cfg, seed=int(record["seed"]), out=out, progress=progress, workers=workers)
+    else:
+        state_path = run / f"pick_{index:02d}" / LOOP_STATE_FILE
+        if not state_path.is_file():
+            raise ConfigError(f"{state_path}: missing (a run recorded before the loop's state was kept per pick "
+                              "cannot be redone from its middle)")
+        state = json.loads(state_path.read_text())
+        before = [dict(p, verdict=v) for p, v in zip(picks[:index], state.pop("verdicts"), strict=False)]
+        for p in before:
+            for name in p["files"].values():
+                (out / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy(run / name, out / name)
+        redo = dict(record, **state, picks=before, config=cfg.to_dict(), video=False)
+        write_atomic(out / RESUME_FILE, json.dumps(redo, indent=2, default=float))
+        harvest(scene, cfg, seed=int(record["seed"]), out=out, progress=progress, workers=workers, resume=True)
+    done = json.loads((out / "summary.json").read_text())["pick_log"]
+    return picks[index], (done[index] if len(done) > index else None)
+
+
 def read_resume(out: Path) -> dict[str, Any]:
     path = Path(out) / RESUME_FILE
     if not path.is_file():
@@ -390,7 +441,14 @@ class RunRecorder:
         write_atomic(self.out / "summary.json", json.dumps(summary, indent=2, default=float))
         write_atomic(self.out / "report.html", report_html(summary, video))
         if resume_record:
-            write_atomic(self.out / RESUME_FILE, json.dumps(loop.record(), indent=2, default=float))
+            record = loop.record()
+            write_atomic(self.out / RESUME_FILE, json.dumps(record, indent=2, default=float))
+            if loop.picks[:loop.finished]:   # the loop as this pick left it, for ``redo_pick``
+                state = {k: record[k] for k in LOOP_STATE_KEYS}
+                state["verdicts"] = [p["verdict"] for p in record["picks"]]
+                folder = self._folder(loop.picks[loop.finished - 1])
+                folder.mkdir(parents=True, exist_ok=True)
+                write_atomic(folder / LOOP_STATE_FILE, json.dumps(state, default=float))
 
     def executed(self, pick: Pick, segments: list[Any]) -> None:
         """The segments as the real world ran them (``pick_NN/executed.npz``), for a resume to replay."""
