@@ -19,6 +19,15 @@ def _small_bed() -> Scene:
     return generate_bed(1, 11, cluster_probability=0.0)
 
 
+def _mechanics_bed() -> Scene:
+    """Two separate caps of 35-45 mm, for the tests of the loop's mechanics (export, park) with a
+    16 x 10 planner. Not a 54 mm cap: with so few samples, under the loop's grip margin
+    (``harvest.plan_force_margin``) its plan ends before the cap is up and with the hand too low to
+    lift (refused as unreachable, and re-planned in a run), which these tests are not about; the
+    harvest benchmark's 60 x 20 plans and the demo harvest such caps."""
+    return generate_bed(2, 4, cluster_probability=0.0, cap_diameter_m=(0.035, 0.045))
+
+
 @pytest.mark.slow
 def test_one_whole_pick_end_to_end(tmp_path) -> None:
     """Scan -> detect -> grasp -> select -> Real2Sim -> MPPI -> IK/RRT -> execute -> drop -> rescan,
@@ -79,7 +88,7 @@ def test_export_plans_every_mushroom_of_one_scan_and_runs_nothing(tmp_path) -> N
     from mushroom_harvest.pipeline import harvest
 
     cfg = CFG.replace(mppi={"samples": 16, "horizon": 10})
-    scene = generate_bed(2, 4, cluster_probability=0.0)
+    scene = _mechanics_bed()
     result = harvest(scene, cfg, seed=0, out=tmp_path, workers=1, executor="export")
     s = result.summary()
     assert [p["status"] for p in s["pick_log"]] == ["exported", "exported"], s["pick_log"]
@@ -105,7 +114,7 @@ def test_a_park_before_the_scan_joins_the_next_pick_smoothly_and_replays(tmp_pat
     from mushroom_harvest.pipeline import HarvestLoop, RunRecorder, harvest
 
     cfg = CFG.replace(mppi={"samples": 16, "horizon": 10}, harvest={"scan_from": "park"})
-    scene = generate_bed(2, 4, cluster_probability=0.0)
+    scene = _mechanics_bed()
     s = harvest(scene, cfg, seed=0, out=tmp_path, workers=1).summary()
     assert len(s["pick_log"]) >= 2, s["pick_log"]
     second = s["pick_log"][1]
