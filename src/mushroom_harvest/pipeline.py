@@ -327,9 +327,11 @@ def redo_pick(run: Path, index: int, out: Path, settings: Sequence[str] = (), pr
     cfg = Config.from_dict(record["config"], where=f"{run}/{RESUME_FILE}: config")
     cfg = with_active_settings(with_settings(cfg.replace(harvest={"max_picks": index + 1}), settings))
     out = Path(out)
-    if out.exists():
+    if out.exists() and any(out.iterdir()):
+        if not (out / RESUME_FILE).is_file():   # only an earlier run's folder is cleared
+            raise ConfigError(f"--out {out}: not empty and not a harvest run's folder: give a new one")
         shutil.rmtree(out)
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
     if index == 0:
         harvest(scene, cfg, seed=int(record["seed"]), out=out, progress=progress, workers=workers)
     else:

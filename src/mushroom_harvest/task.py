@@ -19,8 +19,8 @@ Cost per control step (eq. 4-7, weights of ``CostConfig``)
     C_force  = w_f * F if F > f_safe else w_grip * F                             (eq. 6, as the
                text reads it: penalise force *outside* the safe limit; eq. 6 as printed
                penalises force below it, which ``w_grip`` > 0 adds; off by default). The limit is
-               ``cost.force_margin`` f_safe: f_safe itself by default, 0.85 f_safe in the
-               harvesting loop (``harvest.plan_force_margin``).
+               ``cost.force_margin`` f_safe: f_safe itself by default, less in the harvesting
+               loop (``harvest.plan_force_margin``).
                F is the measured total normal force of the fingers, or the commanded squeeze where
                that is larger (``cost.force_measure``): in the master a cap that slips partly out of
                the fingers feels less than the command; executed open loop on a cap held firmly,

@@ -273,9 +273,9 @@ class RealWorld:
             return True
         if m.attached or (d + m.spec.cap_diameter / 2.0 >= BIN_HALF_M).any():
             return False
-        p_ = self.world.p
-        falling = p_.getLinkState(m.body.uid, CAP_LINK, computeLinkVelocity=1)[6][2] < -FALLING_M_S
-        return bool(falling and not p_.getContactPoints(bodyA=m.body.uid, bodyB=self.gripper.body.uid))
+        bullet = self.world.p
+        falling = bullet.getLinkState(m.body.uid, CAP_LINK, computeLinkVelocity=1)[6][2] < -FALLING_M_S
+        return bool(falling and not bullet.getContactPoints(bodyA=m.body.uid, bodyB=self.gripper.body.uid))
 
     def apex_shift_mm(self, mushroom_id: int) -> float:
         self._truth("how far a mushroom moved")
