@@ -173,3 +173,26 @@ def test_restored_state_reproduces_the_trajectory_through_a_detachment() -> None
         second = _trajectory(sim, 80)
         assert np.abs(first - second).max() < 1e-6
         assert sim.detach_time_s[0] == pytest.approx(detach_first)
+
+
+def test_a_world_interrupted_while_it_connects_is_collected_quietly(monkeypatch) -> None:
+    """A SIGTERM that lands inside ``pybullet.connect`` (the command line turns it into
+    KeyboardInterrupt) must leave no "Exception ignored" traceback when the half-built client is
+    collected: CI once saw one after a run's stop line."""
+    import gc
+    import sys
+
+    import pybullet
+
+    from mushroom_harvest.sim.bullet import World
+
+    def interrupted(*_args, **_kwargs):
+        raise KeyboardInterrupt
+
+    unraisable: list[object] = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(pybullet, "connect", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        World(Config().sim)
+    gc.collect()
+    assert unraisable == []

@@ -20,13 +20,26 @@ from ..config import SimConfig
 from ..pose import Pose
 
 
+class _Client(bc.BulletClient):
+    """PyBullet's client wrapper, safe to collect if its connection was interrupted.
+
+    ``BulletClient.__del__`` reads ``self._client``, which ``__init__`` sets only once
+    ``pybullet.connect`` returns. A Ctrl-C or SIGTERM (the command line raises KeyboardInterrupt
+    for both) that lands while a world is being built left an object without it, and collecting
+    it printed a traceback ("Exception ignored in BulletClient.__del__") after the run's stop
+    line. The class-level ``-1`` (pybullet's "not connected") makes that object's clean-up a
+    no-op."""
+
+    _client: int = -1
+
+
 class World:
     """One PyBullet client with the paper's Table IV settings."""
 
     def __init__(self, cfg: SimConfig, gui: bool = False) -> None:
         self.cfg = cfg
         with quiet_native_output():
-            self.p = bc.BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+            self.p = _Client(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
             # The explicit PD law (tau = kp (q* - q) + kd (qd* - qd)) runs inside the engine.
             self._pd_plugin = self.p.loadPlugin("pdControlPlugin")
         self.p.setPhysicsEngineParameter(
