@@ -203,3 +203,29 @@ def test_a_straight_line_of_no_length_is_a_rest_not_an_error() -> None:
     qs = np.stack([PARK_Q, PARK_Q + 1e-10, PARK_Q + 2e-10])
     t, q, qd, _ = time_dense_path(qs, 1e-7, 0.4, 5.0, Fractions())
     assert len(t) == 2 and np.allclose(q[-1], qs[-1]) and not qd.any() and check_limits(t, q) == []
+
+
+def test_the_uproot_holds_a_freed_cap_with_the_carry_grip_once_the_hand_has_risen() -> None:
+    """The plan's squeeze stands until the hand is ``freed_rise_m`` above its grasp; from there on
+    (even where the plan lowers the hand again) it is at least the carry grip."""
+    from mushroom_harvest.motion.pick import freed_grip_N, freed_rise_m
+    from mushroom_harvest.pipeline import planning_config
+
+    limit = freed_rise_m(planning_config(CFG))
+    assert limit == pytest.approx(2.0 * 1.5 * 8e3 * 0.015 / 1e5)   # 2 S_y L / E of the planned root
+    grip = np.array([2.4, 2.6, 1.0, 1.2, 0.8, 0.6, 2.5])
+    rise = np.array([0.0, 0.001, 0.002, limit, 0.02, 0.0005, 0.03])
+    floored = freed_grip_N(grip, rise, limit, CFG)
+    carry = CFG.harvest.carry_grip_N
+    np.testing.assert_allclose(floored, [2.4, 2.6, 1.0, carry, carry, carry, 2.5])
+    np.testing.assert_allclose(freed_grip_N(grip, rise, np.inf, CFG), grip)
+
+
+def test_the_arm_leaves_the_plan_for_the_lift_soon_after_its_masters_root_failed() -> None:
+    from mushroom_harvest.motion.pick import UprootPlan, uproot_end_s
+
+    plan = UprootPlan(waypoints=[], grip_t_s=np.zeros(1), grip_N=np.zeros(1), opening_m=0.06, initial_grip_N=2.0,
+                      duration_s=1.5, detach_t_s=0.32)
+    assert uproot_end_s(plan, CFG) == pytest.approx(0.32 + CFG.harvest.after_failure_s)
+    assert uproot_end_s(plan, CFG.replace(harvest={"after_failure_s": 5.0})) == 1.5
+    assert uproot_end_s(UprootPlan([], np.zeros(1), np.zeros(1), 0.06, 2.0, 1.5), CFG) == 1.5

@@ -186,7 +186,10 @@ def test_closed_loop_uproot_harvests_and_its_motion_replays(tmp_path) -> None:
     pick = s["pick_log"][0]
     assert pick["status"] == "harvested" and pick["verdict"] == "freed and held", pick["reason"]
     loop = pick["closed_loop"]
-    assert loop["stop"] == "goal reached with the cap free" and loop["updates"] >= 20
+    # the loop hands the freed cap to the straight lift harvest.after_failure_s after its master's root failed
+    assert loop["stop"] == "the root failed: the straight lift takes over" and loop["updates"] >= 10
+    dt = CFG.sim.control_dt_s
+    assert loop["updates"] * dt == pytest.approx(loop["master_detach_s"] + CFG.harvest.after_failure_s, abs=5 * dt)
     assert loop["max_tcp_error_mm"] < 5.0          # the arm followed the re-planned hand path
     assert loop["master_detach_s"] is not None and pick["real_detach_s"] is not None
     assert not s["mushrooms"][0]["bruised"]

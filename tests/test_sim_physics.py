@@ -65,6 +65,27 @@ def test_axial_pull_fails_at_sy_times_a_in_the_crossing_control_step() -> None:
     assert np.all(vm[:crossing] <= cfg.mushroom.yield_stress_Pa)
 
 
+def test_no_root_of_the_spread_stretches_to_the_rise_that_counts_a_cap_freed() -> None:
+    """The uproot floors its squeeze once the hand is ``freed_rise_m`` above the grasp, taking the
+    root to have failed: the strongest root planned for (S_y x 1.5), at the softest E the real
+    world draws (x 0.8), fails under a pull before it has stretched two thirds as far (2.25 of 3.6 mm)."""
+    from mushroom_harvest.motion.pick import freed_rise_m
+    from mushroom_harvest.pipeline import planning_config
+
+    base = Config()
+    plan_cfg = planning_config(base)
+    cfg = plan_cfg.replace(mushroom={"young_modulus_Pa": base.mushroom.young_modulus_Pa
+                                     * (1.0 - base.harvest.world_stiffness_spread)})
+    spec = default_mushroom()
+    f_fail = pull_failure_force_N(spec.stem_diameter, cfg.mushroom)
+    r = ramp_load(spec, cfg, "axial", 1.3 * f_fail, duration_s=6.0)
+    assert r.detach_index is not None
+    stretch = float(np.max(r.response[: r.detach_index]))
+    assert stretch == pytest.approx(cfg.mushroom.yield_stress_Pa * cfg.mushroom.root_length_m
+                                    / cfg.mushroom.young_modulus_Pa, rel=0.15)
+    assert stretch < 0.7 * freed_rise_m(plan_cfg)
+
+
 @pytest.mark.parametrize("lever_m", [0.03, 0.045])
 def test_side_force_fails_at_sy_i_over_hc(lever_m: float) -> None:
     cfg, spec = Config(), default_mushroom()

@@ -6,7 +6,9 @@ path. Closed loop, every control period (``sim.control_dt_s``, 10 ms):
 
 1. MPPI updates its plan from the master's state (K rollouts of T steps, as open loop);
 2. the real arm is sent to where the plan's first action takes the master's hand (IK from the
-   joints the robot reads, one control period of joint motion) with the action's grip;
+   joints the robot reads, one control period of joint motion) with the action's grip (at least
+   ``harvest.carry_grip_N`` once the real hand has risen ``motion.pick.freed_rise_m`` above its
+   grasp: the root has failed, and the fingers carry the cap, as in the open loop);
 3. the master is re-synchronised from the robot's sensing: its hand is moved along the real hand's
    path (the pose from the joint readings through the arm's forward kinematics, the velocity from
    two readings) with the grip as commanded, and the master's cap and roots follow by the master's
@@ -91,6 +93,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
     world's execution log; ``holds``: the loop's test of a sensor reading for a held cap;
     ``executed``: each control period's joint motion is appended to it as a ``Segment`` (what a
     resume replays); ``warm_start``: MPPI's first mean plan (the open-loop plan's first actions)."""
+    from .motion.pick import freed_grip_N, freed_rise_m
     from .planning.mppi import MPPI, MppiSettings
     from .planning.planner import after_detach, make_master
     from .sim.arm import UnreachableError
@@ -118,6 +121,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
         follower = JointFollower(q_cmd, dt)
         prev = model.fk(world.sense().q_rad)
         prev_tcp = prev.position + TCP_OFFSET_M * z_axis(prev.orientation)
+        grasp_z, risen, freed_rise = float(prev_tcp[2]), 0.0, freed_rise_m(plan_cfg)
         start = model.fk(q_cmd)
         cmd_pos, cmd_quat = np.asarray(start.position, dtype=float), np.asarray(start.orientation, dtype=float)
         t0 = world.sim.time_s
@@ -146,6 +150,8 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
             # sampled at 1 kHz (the open loop stretches the plan in time for the same reason); the
             # master then follows the real hand
             grip = float(grip_command_N(action[6], plan_cfg))
+            # a hand this high above its grasp holds a freed cap: the carry grip at least (open loop too)
+            grip = float(freed_grip_N(np.array([grip]), np.array([risen]), freed_rise, cfg)[0])
             seg, reached = follower.toward(q_next, grip)
             rec.slowed += not reached
             q_next = seg.q[-1]
@@ -159,6 +165,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
             twist = np.concatenate([(real_tcp - prev_tcp) / dt, turn / dt])
             accel, velocity = (twist[:3] - velocity) / dt, twist[:3]
             prev, prev_tcp = hand, real_tcp
+            risen = max(risen, float(real_tcp[2]) - grasp_z)
             q = master.follow(hand.position, hand.orientation, twist, grip)
             if q[Q["attached"]] < 0.5 and not narrowed:
                 mppi, narrowed = after_detach(mppi, plan_cfg, seed, action), True
@@ -204,10 +211,13 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
                     master.discard(before_fail)
                     before_fail = master.save()
                 continue
-            if np.linalg.norm(master.goal - q[CAP]) < plan_cfg.cost.goal_tolerance_m and pulled == 0 \
-                    and len(since_fail) >= PULL_PERIODS:
-                rec.stop = "goal reached with the cap free"
-                break
+            if pulled == 0 and len(since_fail) >= PULL_PERIODS:
+                if np.linalg.norm(master.goal - q[CAP]) < plan_cfg.cost.goal_tolerance_m:
+                    rec.stop = "goal reached with the cap free"
+                    break
+                if len(since_fail) * dt >= cfg.harvest.after_failure_s - 1e-9:
+                    rec.stop = "the root failed: the straight lift takes over"   # motion.pick.uproot_end_s
+                    break
         else:
             rec.stop = "time limit"
         # brought to rest within the limits where the last command left it: the carry starts there

@@ -485,8 +485,16 @@ class HarvestConfig:
                                      "(s): the mushroom must have left the fingers", 0.0, 10.0, lo_open=False)
     carry_grip_N: float = _field(
         2.0, "least squeeze on a freed mushroom while the arm lifts and carries it to the bin (N); the plan's "
-             "last grip where higher (the transport shakes it more than the plan's slow lift)", 0.0, 100.0,
+             "last grip where higher (the transport shakes it more than the plan's slow lift); also in the uproot "
+             "once the hand stands higher above its grasp than any root stretches before it fails (twice S_y L / E "
+             "of the planned root, 3.6 mm): the plan eases its grip to what holds its master's cap, and the real "
+             "fingers lose caps there", 0.0, 100.0,
         lo_open=False)
+    after_failure_s: float = _field(
+        0.1, "the arm follows the plan this long after its master's root failed, then lifts straight up (s): "
+             "past the failure the plan's sampled twists wander and drag the freed cap over the casing, which "
+             "the real fingers do not hold through (motion.pick.uproot_end_s); a large value keeps the whole plan",
+        0.0, 100.0, lo_open=False)
     rrt_time_s: float = _field(3.0, "time budget of one RRT-Connect query (s)", 0.0, 600.0)
     collision_margin_m: float = _field(0.005, "clearance the free-space motions keep from obstacles (m)", 0.0, 0.1,
                                        lo_open=False)

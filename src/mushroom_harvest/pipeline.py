@@ -744,7 +744,7 @@ class HarvestLoop:
     def plan(self, pick: Pick, choice: Choice) -> Motion | None:
         """Real2Sim on the perceived bed, MPPI in the master, IK and RRT-Connect for the arm; None
         (and the pick's status) where a step fails."""
-        from .motion.pick import UprootPlan, grasp_yaw, pick_segments, unmodelled_points
+        from .motion.pick import UprootPlan, freed_rise_m, grasp_yaw, pick_segments, unmodelled_points
         from .planning.planner import plan_uprooting
         from .real2sim import hand_yaw, scene_from_detections
         from .sim.arm import ArmModel, UnreachableError
@@ -796,7 +796,8 @@ class HarvestLoop:
                 waypoints=plan.waypoints, grip_t_s=np.asarray(plan.log.t_s[:-1]),
                 grip_N=grip_command_N(np.asarray(plan.log.actions)[:, 6], cfg),
                 opening_m=grasp_opening_m(target_spec), initial_grip_N=plan.initial_grip_N,
-                duration_s=float(plan.log.t_s[-1]))
+                duration_s=float(plan.log.t_s[-1]), freed_rise_m=freed_rise_m(plan_cfg),
+                detach_t_s=plan.detach_time_s)
             try:
                 segments = pick_segments(model, self.robot.commanded_q, uproot, target_spec, cfg,
                                          [s for s in master.mushrooms if s.id != index])

@@ -49,6 +49,36 @@ class UprootPlan:
     opening_m: float          # hand opening before closing on the cap
     initial_grip_N: float
     duration_s: float
+    freed_rise_m: float = np.inf   # above its grasp by this, the hand holds a freed cap (``freed_rise_m``)
+    detach_t_s: float | None = None  # when the master's root failed (s into the plan); None: it did not
+
+
+FREED_RISE_FACTOR = 2.0   # the hand counts a cap as freed at this many times the longest root stretch
+
+
+def freed_rise_m(plan_cfg: Config) -> float:
+    """How far above its grasp the hand may lift a cap whose root still holds, times
+    ``FREED_RISE_FACTOR``: a root under a pull fails at S_y A, where eq. 1's axial stiffness E A / L
+    has stretched it by S_y L / E, so the strongest root the planner plans for (``plan_cfg``, from
+    ``pipeline.planning_config``: S_y x 1.5, and more for a retry) fails within that stretch
+    (1.8 mm by default; 3.6 mm returned). A bend or a twist turns the cap without lifting the hand.
+    Higher than this, the root has failed, whatever the master thought."""
+    m = plan_cfg.mushroom
+    return FREED_RISE_FACTOR * m.yield_stress_Pa * m.root_length_m / m.young_modulus_Pa
+
+
+def freed_grip_N(grip_N: np.ndarray, rise_m: np.ndarray, freed_rise: float, cfg: Config) -> np.ndarray:
+    """The squeeze along an uproot with ``harvest.carry_grip_N`` as its floor from the first sample
+    whose hand stands ``freed_rise`` (``freed_rise_m``) or more above its grasp (``rise_m``) on.
+
+    The planner's C_force (eq. 6) rewards every newton less, and once its master's root has
+    failed it lets the squeeze fall to what holds the master's cap (traced: 1.4 N on a 33 g cap
+    at friction 0.31, 80-90% of what friction carries), and the real fingers, one contact
+    point on each pad, lose caps there that the master keeps (5 of 12 lost caps of a rough-bed
+    run were kept with this floor from the real root's failure on). The lift and the transport
+    already hold with it (``carry_segments``); from here on the cap hangs from the fingers too."""
+    freed = np.maximum.accumulate(np.asarray(rise_m) >= freed_rise)
+    return np.where(freed, np.maximum(grip_N, cfg.harvest.carry_grip_N), grip_N)
 
 
 def interpolate_waypoints(waypoints: Sequence[Waypoint], t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -344,6 +374,21 @@ def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q:
     return segments
 
 
+def uproot_end_s(plan: UprootPlan, cfg: Config) -> float:
+    """Where the arm leaves the plan for the straight lift (s into it): ``harvest.after_failure_s``
+    after the master's root failed, or the plan's end.
+
+    Past the failure the plan carries the freed cap to its goal by MPPI's sampled twists, which
+    wander (down as well as up, sideways by several millimetres) and drag the cap's stem over the
+    casing; the master's fingers hold it through that, the real ones (one contact point on each
+    pad, nothing that stops a cap turning about the line between them) let it turn in the hand and
+    drop it (traced on rough beds: 11-34 deg and 7-90 deg of turn in the hand before the cap fell).
+    The lift that follows is a straight, collision-checked line up at the carry grip."""
+    if plan.detach_t_s is None:
+        return plan.duration_s
+    return float(min(plan.duration_s, plan.detach_t_s + cfg.harvest.after_failure_s))
+
+
 def park_segment(model: ArmModel, q_now: np.ndarray, cfg: Config) -> Segment:
     """The move to ``PARK_Q`` (out of every scan view) from ``q_now``, hand open."""
     seg = free_move(model, q_now, PARK_Q, cfg, "park", cfg.gripper.max_opening_m)
@@ -376,7 +421,7 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
                             grip_N=np.full(2, plan.initial_grip_N), hold_s=CLOSE_SETTLE_S))
     # uproot: the plan's poses at its own control times
     dt = float(np.median(np.diff(plan.grip_t_s))) if len(plan.grip_t_s) > 1 else cfg.sim.control_dt_s
-    t_plan = np.arange(0.0, plan.duration_s + 1e-9, dt)
+    t_plan = np.arange(0.0, uproot_end_s(plan, cfg) + 1e-9, dt)
     lines, lines_q = interpolate_waypoints(plan.waypoints, t_plan)
     pos, quat, n_blend = blend(lines, lines_q, dt, cfg.mppi.max_linear_accel_m_s2,
                                 cfg.mppi.max_angular_accel_rad_s2)
@@ -393,6 +438,8 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
         raise UnreachableError(str(exc)) from None
     # the grip at each sample's plan time; the blend lags by n/2 samples
     grip = np.interp(t_up / stretch - 0.5 * n_blend * dt, plan.grip_t_s, plan.grip_N)
+    rise = np.interp(t_up / stretch, t, pos[:, 2]) - pos[0, 2]
+    grip = freed_grip_N(grip, rise, plan.freed_rise_m, cfg)
     corner_mm = float(polyline_distance(pos, np.array([w.position for w in plan.waypoints])).max() * 1e3)
     segments.append(Segment("uproot", t_up, q_up, qd_up, grip_N=grip, qdd=qdd_up,
                             notes={"time_stretch": stretch, "blend_s": n_blend * dt, "blend_offset_mm": corner_mm}))
