@@ -8,7 +8,9 @@ path. Closed loop, every control period (``sim.control_dt_s``, 10 ms):
 2. the real arm is sent to where the plan's first action takes the master's hand (IK from the
    joints the robot reads, one control period of joint motion) with the action's grip (at least
    ``harvest.carry_grip_N`` once the real hand has risen ``motion.pick.freed_rise_m`` above its
-   grasp: the root has failed, and the fingers carry the cap, as in the open loop);
+   grasp: the root has failed, and the fingers carry the cap, as in the open loop); the loop
+   hands over to the straight lift ``harvest.after_failure_s`` after the master's root failed,
+   at the first period from which that lift touches nothing (``motion.pick.lift_segment``);
 3. the master is re-synchronised from the robot's sensing: its hand is moved along the real hand's
    path (the pose from the joint readings through the arm's forward kinematics, the velocity from
    two readings) with the grip as commanded, and the master's cap and roots follow by the master's
@@ -93,7 +95,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
     world's execution log; ``holds``: the loop's test of a sensor reading for a held cap;
     ``executed``: each control period's joint motion is appended to it as a ``Segment`` (what a
     resume replays); ``warm_start``: MPPI's first mean plan (the open-loop plan's first actions)."""
-    from .motion.pick import freed_grip_N, freed_rise_m
+    from .motion.pick import freed_grip_N, freed_rise_m, lift_segment
     from .planning.mppi import MPPI, MppiSettings
     from .planning.planner import after_detach, make_master
     from .sim.arm import UnreachableError
@@ -122,6 +124,19 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
         prev = model.fk(world.sense().q_rad)
         prev_tcp = prev.position + TCP_OFFSET_M * z_axis(prev.orientation)
         grasp_z, risen, freed_rise = float(prev_tcp[2]), 0.0, freed_rise_m(plan_cfg)
+        others = [s for s in master_scene.mushrooms if s.id != target_id]
+
+        def lift_is_clear(q: np.ndarray) -> bool:
+            """Whether the straight lift from ``q`` touches nothing: the hand may end a bend beside
+            a neighbour, and once the loop has ended the carry must start from where it stopped."""
+            pose = model.fk(q)
+            try:
+                lift_segment(model, q, pose.position + TCP_OFFSET_M * z_axis(pose.orientation),
+                             np.asarray(pose.orientation, dtype=float), spec, cfg, others)
+            except UnreachableError:
+                return False
+            return True
+
         start = model.fk(q_cmd)
         cmd_pos, cmd_quat = np.asarray(start.position, dtype=float), np.asarray(start.orientation, dtype=float)
         t0 = world.sim.time_s
@@ -215,7 +230,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
                 if np.linalg.norm(master.goal - q[CAP]) < plan_cfg.cost.goal_tolerance_m:
                     rec.stop = "goal reached with the cap free"
                     break
-                if len(since_fail) * dt >= cfg.harvest.after_failure_s - 1e-9:
+                if len(since_fail) * dt >= cfg.harvest.after_failure_s - 1e-9 and lift_is_clear(q_cmd):
                     rec.stop = "the root failed: the straight lift takes over"   # motion.pick.uproot_end_s
                     break
         else:

@@ -339,11 +339,12 @@ def grasp_yaw(model: ArmModel, spec: MushroomSpec, yaw_rad: float, q_seed: np.nd
     raise UnreachableError(f"no top-down grasp yaw fits: {'; '.join(reasons.values())}")
 
 
-def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, grip_N: float,
-                   target: MushroomSpec, cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
-    """Lift, retreat and drop from where an uproot left the arm (``q_end``, TCP ``end_p`` with
-    hand orientation ``end_q``), carrying with ``grip_N`` or ``harvest.carry_grip_N``, whichever is
-    larger (the plan may relax the grip once the cap hangs still; the transport shakes it more)."""
+def lift_segment(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, target: MushroomSpec,
+                 cfg: Config, others: Sequence[MushroomSpec] = ()) -> Segment:
+    """The straight lift from where an uproot left the arm (``q_end``, TCP ``end_p`` with hand
+    orientation ``end_q``) to where the hanging mushroom clears every other one; raises
+    UnreachableError where the hand would touch anything on the way (the closed loop asks this
+    before it hands over)."""
     h = cfg.harvest
     # high enough that the mushroom hanging from the fingers clears every other mushroom's top
     hang = target.stem_height + target.cap_height
@@ -355,7 +356,16 @@ def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q:
     # it starts where the plan left the hand, next to the neighbours: contact-free is the test (also
     # with the casing: a plan that ends with a finger on it is refused and re-planned; letting such
     # a lift go, tried once, lost a cap on a flat bed that the re-plan harvested)
-    segments = [cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0)]
+    return cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0)
+
+
+def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, grip_N: float,
+                   target: MushroomSpec, cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
+    """Lift (``lift_segment``), retreat and drop from where an uproot left the arm, carrying with
+    ``grip_N`` or ``harvest.carry_grip_N``, whichever is larger (the plan may relax the grip once
+    the cap hangs still; the transport shakes it more)."""
+    h = cfg.harvest
+    segments = [lift_segment(model, q_end, end_p, end_q, target, cfg, others)]
     model.carry(target)
     hold = max(grip_N, h.carry_grip_N)
     segments[-1].grip_N = np.full(len(segments[-1].t), hold)
