@@ -71,10 +71,11 @@ def freed_grip_N(grip_N: np.ndarray, rise_m: np.ndarray, freed_rise: float, cfg:
     """The squeeze along an uproot with ``harvest.carry_grip_N`` as its floor from the first sample
     whose hand stands ``freed_rise`` (``freed_rise_m``) or more above its grasp (``rise_m``) on.
 
-    The planner's C_force (eq. 6) rewards every newton less, and once its master's root has
-    failed it lets the squeeze fall to what holds the master's cap (traced: 1.4 N on a 33 g cap
-    at friction 0.31, 80-90% of what friction carries), and the real fingers, one contact
-    point on each pad, lose caps there that the master keeps (5 of 12 lost caps of a rough-bed
+    Nothing in the planner's cost holds the squeeze up once its master's root has failed (C_force,
+    eq. 6, only penalises force above its threshold), so MPPI's grip noise lets it fall to what
+    holds the master's cap (traced: 1.4 N on a 33 g cap at friction 0.31, 80-90% of what friction
+    carries), and the real fingers, one contact point on each pad, lose caps there that the master
+    keeps (5 of 12 lost caps of a rough-bed
     run were kept with this floor from the real root's failure on). The lift and the transport
     already hold with it (``carry_segments``); from here on the cap hangs from the fingers too."""
     freed = np.maximum.accumulate(np.asarray(rise_m) >= freed_rise)
