@@ -144,6 +144,11 @@ def test_icp_recovers_injected_pose_errors() -> None:
     before, after = spread(reported), spread(refined)
     assert before > 2e-3
     assert after < 5e-4 and after < before / 5
+    # the same frames, the same poses to the last bit (on Open3D's threads they differed by 2.2e-16
+    # in some of four tries, and a harvest run amplified that into other picks)
+    for _ in range(4):
+        again = refine_poses(frames, cfg.scan)
+        assert all(np.array_equal(a, b) for a, b in zip(refined, again, strict=True))
 
 
 def test_vgn_grid_frame_and_values() -> None:

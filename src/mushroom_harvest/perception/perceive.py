@@ -93,7 +93,7 @@ def perceive(camera: Camera, bed: Bed, cfg: PerceptionConfig, seed: int = 0, vie
     from .estimate import estimate_mushrooms, fit_casing_plane, mark_ready
     from .fusion import bed_box, fuse
     from .ground import casing_and_colours
-    from .scan import PoseErrorModel, arc_poses, capture_scan, refine_poses
+    from .scan import PoseErrorModel, arc_poses, capture_scan, one_thread, refine_poses
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
     note = progress or (lambda _stage: None)
@@ -109,25 +109,26 @@ def perceive(camera: Camera, bed: Bed, cfg: PerceptionConfig, seed: int = 0, vie
         cpu[stage] = time.process_time() - clock[1]
         note(stage)
 
-    start()
-    poses = arc_poses(cfg.scan, bed, views)
-    errors = PoseErrorModel(cfg.scan.pose_sigma_m, cfg.scan.pose_sigma_deg)
-    frames = capture_scan(camera, poses, errors, rng)
-    stop("render")
-    start()
-    refined = refine_poses(frames, cfg.scan, crop=bed_box(bed))
-    stop("icp")
-    start()
-    fused = fuse(frames, refined, bed, cfg.fusion)
-    stop("fusion")
-    start()
-    casing = fit_casing_plane(fused.points, cfg.estimate.plane_threshold_m, seed)[0] if len(fused.points) >= 100 \
-        else None
-    ground, like = (None, None) if casing is None else \
-        casing_and_colours(fused.points, fused.colors, casing, cfg.estimate)
-    detections = estimate_mushrooms(fused.points, cfg.estimate, seed=seed, casing=ground, cap_like=like)
-    detections = mark_ready(detections, default_ready_diameter() if ready_diameter_m is None else ready_diameter_m)
-    stop("estimation")
+    with one_thread():   # the same seed, the same result (scan.one_thread)
+        start()
+        poses = arc_poses(cfg.scan, bed, views)
+        errors = PoseErrorModel(cfg.scan.pose_sigma_m, cfg.scan.pose_sigma_deg)
+        frames = capture_scan(camera, poses, errors, rng)
+        stop("render")
+        start()
+        refined = refine_poses(frames, cfg.scan, crop=bed_box(bed))
+        stop("icp")
+        start()
+        fused = fuse(frames, refined, bed, cfg.fusion)
+        stop("fusion")
+        start()
+        casing = fit_casing_plane(fused.points, cfg.estimate.plane_threshold_m, seed)[0] if len(fused.points) >= 100 \
+            else None
+        ground, like = (None, None) if casing is None else \
+            casing_and_colours(fused.points, fused.colors, casing, cfg.estimate)
+        detections = estimate_mushrooms(fused.points, cfg.estimate, seed=seed, casing=ground, cap_like=like)
+        detections = mark_ready(detections, default_ready_diameter() if ready_diameter_m is None else ready_diameter_m)
+        stop("estimation")
     return PerceptionResult(detections, fused, frames, refined, casing, times, cpu, ground=ground)
 
 

@@ -18,7 +18,8 @@ estimate when every view's error has zero mean.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -151,6 +152,22 @@ def _average_correction(corrections: Sequence[np.ndarray]) -> np.ndarray:
     return rigid(rv, tr)
 
 
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Open3D on one thread inside. Its ICP sums the correspondences' terms over threads in the
+    order they finish, so the same frames gave poses that differ in the last bit from run to run
+    (2.2e-16), and a harvest run, whose later steps amplify any difference, did not repeat itself
+    with the same seed (two runs of one rough bed parted at its eighth pick). ``perceive`` runs
+    every stage so: on this machine's 2 cores a rough bed's scan then takes 0.2 s longer (the
+    fusion; the ICP's time did not change)."""
+    n = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(n)
+
+
 def refine_poses(frames: Sequence[DepthFrame], cfg: ScanConfig, crop: tuple[np.ndarray, np.ndarray] | None = None,
                  passes: int = 2) -> list[np.ndarray]:
     """ICP-refined ``T_world_camera`` of every frame (the frames' own poses are the start).
@@ -178,8 +195,9 @@ def refine_poses(frames: Sequence[DepthFrame], cfg: ScanConfig, crop: tuple[np.n
         for k in range(len(frames)):
             target = _merge([w for j, w in enumerate(world) if j != k], cfg.icp_voxel_m)
             for dist in (2.0 * cfg.icp_max_distance_m, cfg.icp_max_distance_m):
-                result = o3d.pipelines.registration.registration_icp(
-                    local[k], target, dist, poses[k], estimation, criteria)
+                with one_thread():   # the same frames, the same poses (one_thread)
+                    result = o3d.pipelines.registration.registration_icp(
+                        local[k], target, dist, poses[k], estimation, criteria)
                 poses[k] = np.asarray(result.transformation)
             world[k] = o3d.geometry.PointCloud(local[k]).transform(poses[k])
     corrections = [p @ np.linalg.inv(f.pose) for p, f in zip(poses, frames, strict=True)]
