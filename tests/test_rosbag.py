@@ -301,10 +301,10 @@ def test_ros2_depth_images_with_tf_give_the_folder_recordings_detections(tmp_pat
     """16UC1 depth + CameraInfo + /tf (and /tf_static) in a ROS 2 sqlite3 bag: the same frames as the
     recording folder (poses composed through TF at the images' stamps, the sibling camera_info
     chosen), and through ICP and TSDF the folder's detections, meeting scan's apex threshold.
-    Detections are compared within 1 mm, not exactly: the recording path is not bit-reproducible
-    (Open3D's multi-threaded ICP differs in the last bits from run to run, as do poses that went
-    through TF's quaternions, and the later steps can make that 0.4 mm for the same 4 frames, and
-    1.6 mm for 3)."""
+    Detections are compared within 1 mm, not exactly: poses that went through TF's quaternions
+    differ from the folder's in the last bits, and the later steps can make that 0.4 mm for the
+    same 4 frames, and 1.6 mm for 3 (measured when Open3D's ICP also ran on its threads, which
+    added its own last-bit differences; ``perception.scan.one_thread``)."""
     frames = bed_recording["frames"]
     folder = tmp_path / "rec"
     write_recording(folder, frames)

@@ -63,26 +63,13 @@ def test_fingertip_sensors_and_the_judges_force_record_against_the_command() -> 
     """Fingers closed on a cap with a total squeeze F: at rest the two fingertip sensors sum to F
     (Newton's third law on the cap) and the hand holds; the judge's per-step record peaks at or above
     F and counts the time above f_safe exactly when F exceeds it."""
-    from mushroom_harvest.hand import top_down
-    from mushroom_harvest.panda import PARK_Q
     from mushroom_harvest.pipeline import holds
-    from mushroom_harvest.sim.arm import ArmModel
-    from mushroom_harvest.sim.gripper import FINGERS
-    from mushroom_harvest.task import grasp_opening_m, grip_point
 
     scene = single_mushroom_scene()
     spec = scene.mushrooms[0]
     f_safe = CFG.gripper.f_safe_N
-    with RealWorld(scene, CFG) as world, ArmModel(CFG, world.base, scene.bed, ()) as model:
-        tcp = grip_point(spec)
-        q = model.ik(tcp, top_down(tcp).orientation, PARK_Q, restarts=4)
-        world.arm.reset(q)                                    # the hand put round the cap, open
-        world.q_target = q.copy()
-        world.gripper.body.set_pose(world.arm.hand_pose())
-        for j in FINGERS:
-            world.gripper.body.reset_joint(j, grasp_opening_m(spec) / 2)
-        world.gripper.open(grasp_opening_m(spec))
-        world.settle(0.2)
+    with RealWorld(scene, CFG) as world:
+        _hand_round_the_cap(world, spec)
         assert not holds(world.sense().to_dict())             # open: nothing touches the pads
         with world.judging():
             world.take_record()
@@ -99,6 +86,60 @@ def test_fingertip_sensors_and_the_judges_force_record_against_the_command() -> 
                 assert record.over_f_safe_s.get(0, 0.0) < 0.02     # at most the closing impact
             else:
                 assert record.over_f_safe_s[0] == pytest.approx(hold_s, abs=0.01)
+
+
+def _hand_round_the_cap(world: RealWorld, spec: object) -> None:
+    """Put the arm's open hand round ``spec``'s cap at its grip point, as the descent leaves it."""
+    from mushroom_harvest.hand import top_down
+    from mushroom_harvest.panda import PARK_Q
+    from mushroom_harvest.sim.arm import ArmModel
+    from mushroom_harvest.sim.gripper import FINGERS
+    from mushroom_harvest.task import grasp_opening_m, grip_point
+
+    with ArmModel(CFG, world.base, world.scene.bed, ()) as model:
+        tcp = grip_point(spec)
+        q = model.ik(tcp, top_down(tcp).orientation, PARK_Q, restarts=4)
+    world.arm.reset(q)
+    world.q_target = q.copy()
+    world.gripper.body.set_pose(world.arm.hand_pose())
+    for j in FINGERS:
+        world.gripper.body.reset_joint(j, grasp_opening_m(spec) / 2)
+    world.gripper.open(grasp_opening_m(spec))
+    world.settle(0.2)
+
+
+def test_the_hand_closes_on_a_cap_slowly_enough_that_the_impact_does_not_bruise_it() -> None:
+    """The arm's hand closes at ``harvest.grasp_speed_m_s`` (0.02 m/s, the robot adapter's grasp
+    speed): with a start grip at the loop's margin (0.85 f_safe) the squeeze's peak as the fingers
+    hit the cap stays under f_safe, and the impact above the grip is smaller than at the fingers'
+    opening speed (0.05 m/s): here 0.25 N against 0.35 N, a part of it (m v / dt) growing with the
+    speed. Re-executed, the pick of a rough-bed run that bruised a 52 mm cap at the close (3.09 N
+    from a 2.27 N start, the arm just down from its descent) peaks at 2.36 N at 0.02 m/s."""
+    from mushroom_harvest.motion.pick import CLOSE_AFTER_TOUCH_S, UprootPlan, close_hold_s
+    from mushroom_harvest.task import grasp_opening_m
+
+    spec = single_mushroom_scene().mushrooms[0]
+    grip = CFG.harvest.plan_force_margin * CFG.gripper.f_safe_N
+    over = {}
+    for speed in (CFG.harvest.grasp_speed_m_s, CFG.gripper.finger_speed_m_s):
+        with RealWorld(single_mushroom_scene(), CFG) as world:
+            _hand_round_the_cap(world, spec)
+            world.gripper.close_speed_m_s = speed
+            with world.judging():
+                world.take_record()
+            world.gripper.close(grip)
+            world.settle(0.4)
+            with world.judging():
+                over[speed] = world.take_record().peak_grip_N[0] - grip
+            assert world.sense().finger_force_N.sum() == pytest.approx(grip, rel=0.03)
+    slow, fast = over[CFG.harvest.grasp_speed_m_s], over[CFG.gripper.finger_speed_m_s]
+    assert grip + slow < CFG.gripper.f_safe_N
+    assert slow < 0.8 * fast
+    # the close waits for the slower fingers to reach the cap and settle
+    plan = UprootPlan(waypoints=(), grip_t_s=np.zeros(1), grip_N=np.zeros(1), opening_m=grasp_opening_m(spec),
+                      initial_grip_N=grip, duration_s=1.0)
+    travel_s = (grasp_opening_m(spec) - spec.cap_diameter) / 2 / CFG.harvest.grasp_speed_m_s
+    assert close_hold_s(plan, spec, CFG) == pytest.approx(travel_s + CLOSE_AFTER_TOUCH_S)
 
 
 def test_the_casing_comes_from_the_scan_not_the_tray_setting() -> None:

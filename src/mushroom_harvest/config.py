@@ -483,6 +483,11 @@ class HarvestConfig:
                             choices=("drop-off", "park"))
     drop_wait_s: float = _field(0.3, "after opening the hand over the bin, wait this long before the arm moves on "
                                      "(s): the mushroom must have left the fingers", 0.0, 10.0, lo_open=False)
+    grasp_speed_m_s: float = _field(
+        0.02, "the fingers' speed when the arm's hand closes on a cap (m/s), as the robot adapter's grasp command "
+              "(robot.franka.controller_stream's gripper_speed_m_s): a finger's momentum at contact adds about "
+              "m v / dt to the squeeze for a physics step, 0.75 N per finger at the 0.05 m/s the fingers open at; "
+              "that bruised a 52 mm cap started at 2.27 N (3.09 N for 1 ms)", 0.0, 1.0)
     carry_grip_N: float = _field(
         2.0, "least squeeze on a freed mushroom while the arm lifts and carries it to the bin (N); the plan's "
              "last grip where higher (the transport shakes it more than the plan's slow lift); also in the uproot "

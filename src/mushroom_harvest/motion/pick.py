@@ -37,6 +37,7 @@ from .trajectory import Fractions, Segment, check_limits, spline_timing, time_de
 
 CARTESIAN_STEP_M = 0.001
 CLOSE_SETTLE_S = 0.3   # as the planner's master settles after closing (UprootSim.close_on_cap)
+CLOSE_AFTER_TOUCH_S = 0.1   # the squeeze settles this long after the fingers reached the cap
 
 
 @dataclass(frozen=True)
@@ -407,6 +408,14 @@ def park_segment(model: ArmModel, q_now: np.ndarray, cfg: Config) -> Segment:
     return seg
 
 
+def close_hold_s(plan: UprootPlan, target: MushroomSpec, cfg: Config) -> float:
+    """How long the closed hand waits before the uproot: the fingers' travel from the plan's opening to
+    the cap at ``harvest.grasp_speed_m_s`` and ``CLOSE_AFTER_TOUCH_S`` after they touched it, at least
+    ``CLOSE_SETTLE_S`` (the master's settle)."""
+    travel_s = max(0.0, 0.5 * (plan.opening_m - target.cap_diameter)) / cfg.harvest.grasp_speed_m_s
+    return max(CLOSE_SETTLE_S, travel_s + CLOSE_AFTER_TOUCH_S)
+
+
 def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: MushroomSpec,
                   cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
     """Every segment of one pick, from the arm's configuration ``q_now``; raises UnreachableError.
@@ -429,7 +438,7 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
                                    casing_margin_m=0.5 * h.finger_casing_clearance_m))
     q_grasp = segments[-1].q[-1]
     segments.append(Segment("close", np.array([0.0, 1e-3]), np.stack([q_grasp] * 2), np.zeros((2, 7)),
-                            grip_N=np.full(2, plan.initial_grip_N), hold_s=CLOSE_SETTLE_S))
+                            grip_N=np.full(2, plan.initial_grip_N), hold_s=close_hold_s(plan, target, cfg)))
     # uproot: the plan's poses at its own control times
     dt = float(np.median(np.diff(plan.grip_t_s))) if len(plan.grip_t_s) > 1 else cfg.sim.control_dt_s
     t_plan = np.arange(0.0, uproot_end_s(plan, cfg) + 1e-9, dt)

@@ -107,7 +107,8 @@ class RealWorld:
         self.world = self.sim.world
         self.base = Pose.of((h.arm_base_x_m, h.arm_base_y_m, h.arm_base_z_m + scene.bed.casing_height))
         self.arm = PandaArm(self.world, self.base)
-        self.gripper = Gripper(self.world, cfg.gripper, Pose.of((0, 0, 0)), mount=(self.arm.body, HAND_LINK))
+        self.gripper = Gripper(self.world, cfg.gripper, Pose.of((0, 0, 0)), mount=(self.arm.body, HAND_LINK),
+                               close_speed_m_s=h.grasp_speed_m_s)
         for link in (5, 6, 7):   # the hand touches the wrist only through its mount
             for hand_link in (-1, *FINGERS):
                 self.world.disable_collision(self.arm.body, link, self.gripper.body, hand_link)

@@ -33,10 +33,12 @@ class Gripper:
     """The floating hand, moved through a fixed constraint at its flange."""
 
     def __init__(self, world: World, cfg: GripperConfig, pose: Pose, opening_m: float | None = None,
-                 mount: tuple[Body, int] | None = None) -> None:
+                 mount: tuple[Body, int] | None = None, close_speed_m_s: float | None = None) -> None:
         """``mount`` = (arm body, link): fix the flange to that link's frame (an arm's hand flange)
-        instead of to a world target; such a hand moves only with its arm."""
+        instead of to a world target; such a hand moves only with its arm. ``close_speed_m_s``:
+        the fingers' speed when they close (a grasp command's speed); None: ``finger_speed_m_s``."""
         self.world, self.cfg = world, cfg
+        self.close_speed_m_s = cfg.finger_speed_m_s if close_speed_m_s is None else float(close_speed_m_s)
         self.mount = mount
         if mount is not None:
             pose = mount[0].link_pose(mount[1])
@@ -122,8 +124,8 @@ class Gripper:
 
     def _command_fingers(self) -> None:
         force = max(self.grip_force_N / 2.0, 0.0)
-        self.body.position_control(FINGERS, [self.finger_target_m] * 2, [force] * 2,
-                                   max_velocity=self.cfg.finger_speed_m_s)
+        speed = self.close_speed_m_s if self.finger_target_m == 0.0 else self.cfg.finger_speed_m_s
+        self.body.position_control(FINGERS, [self.finger_target_m] * 2, [force] * 2, max_velocity=speed)
 
     def resync(self, target: Pose, grip_force_N: float, finger_target_m: float) -> None:
         """Re-apply Python-side commands after a state restore."""
