@@ -190,16 +190,16 @@ def refine_poses(frames: Sequence[DepthFrame], cfg: ScanConfig, crop: tuple[np.n
             lo, hi = crop
             p = p[np.all((w >= lo) & (w <= hi), axis=1)]
         local.append(_cloud(p, cfg.icp_voxel_m, np.zeros(3)))   # in the camera frame
-    for _ in range(passes):
-        world = [o3d.geometry.PointCloud(c).transform(t) for c, t in zip(local, poses, strict=True)]
-        for k in range(len(frames)):
-            target = _merge([w for j, w in enumerate(world) if j != k], cfg.icp_voxel_m)
-            for dist in (2.0 * cfg.icp_max_distance_m, cfg.icp_max_distance_m):
-                with one_thread():   # the same frames, the same poses (one_thread)
+    with one_thread():   # the same frames, the same poses (one_thread)
+        for _ in range(passes):
+            world = [o3d.geometry.PointCloud(c).transform(t) for c, t in zip(local, poses, strict=True)]
+            for k in range(len(frames)):
+                target = _merge([w for j, w in enumerate(world) if j != k], cfg.icp_voxel_m)
+                for dist in (2.0 * cfg.icp_max_distance_m, cfg.icp_max_distance_m):
                     result = o3d.pipelines.registration.registration_icp(
                         local[k], target, dist, poses[k], estimation, criteria)
-                poses[k] = np.asarray(result.transformation)
-            world[k] = o3d.geometry.PointCloud(local[k]).transform(poses[k])
+                    poses[k] = np.asarray(result.transformation)
+                world[k] = o3d.geometry.PointCloud(local[k]).transform(poses[k])
     corrections = [p @ np.linalg.inv(f.pose) for p, f in zip(poses, frames, strict=True)]
     gauge = np.linalg.inv(_average_correction(corrections))
     return [gauge @ p for p in poses]
