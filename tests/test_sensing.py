@@ -88,8 +88,12 @@ def test_fingertip_sensors_and_the_judges_force_record_against_the_command() -> 
                 assert record.over_f_safe_s[0] == pytest.approx(hold_s, abs=0.01)
 
 
-def _hand_round_the_cap(world: RealWorld, spec: object) -> None:
-    """Put the arm's open hand round ``spec``'s cap at its grip point, as the descent leaves it."""
+def _hand_round_the_cap(world: RealWorld, spec: object, miss_m: float = 0.0) -> np.ndarray:
+    """Put the arm's open hand round ``spec``'s cap at its grip point, as the descent leaves it,
+    ``miss_m`` off it along the hand's closing axis (towards the finger on its + side); returns the
+    arm's configuration."""
+    from scipy.spatial.transform import Rotation
+
     from mushroom_harvest.hand import top_down
     from mushroom_harvest.panda import PARK_Q
     from mushroom_harvest.sim.arm import ArmModel
@@ -98,7 +102,9 @@ def _hand_round_the_cap(world: RealWorld, spec: object) -> None:
 
     with ArmModel(CFG, world.base, world.scene.bed, ()) as model:
         tcp = grip_point(spec)
-        q = model.ik(tcp, top_down(tcp).orientation, PARK_Q, restarts=4)
+        orientation = top_down(tcp).orientation
+        q = model.ik(tcp + miss_m * Rotation.from_quat(orientation).as_matrix()[:, 1], orientation, PARK_Q,
+                     restarts=4)
     world.arm.reset(q)
     world.q_target = q.copy()
     world.gripper.body.set_pose(world.arm.hand_pose())
@@ -106,6 +112,47 @@ def _hand_round_the_cap(world: RealWorld, spec: object) -> None:
         world.gripper.body.reset_joint(j, grasp_opening_m(spec) / 2)
     world.gripper.open(grasp_opening_m(spec))
     world.settle(0.2)
+    return q
+
+
+def test_a_compliant_close_centres_the_hand_on_a_cap_the_perceived_centre_missed() -> None:
+    """The real world's close runs with the hand compliant across its closing axis
+    (``harvest.grasp_centring_m_per_N_s``): a hand 3 mm off the cap's centre, either way, moves onto
+    it as the nearer finger touches, and the cap's apex moves under 0.5 mm; a rigid hand (0) pushes
+    it 2.5 mm or more aside (measured: 4.4-4.8 mm rigid, 0.19-0.20 mm compliant). With the hand on
+    the centre it stays within 0.3 mm (0.17 mm either way). No close bruises (peaks 2.6-2.8 N
+    against f_safe 3 N). Replayed as commanded (``as_run``) in a fresh world, without the
+    compliance, the close brings the cap to the same place to the last bit, as a resume needs."""
+    from mushroom_harvest.motion.trajectory import Segment
+    from mushroom_harvest.robot.executor import ExecutionLog
+
+    scene = single_mushroom_scene()
+    spec = scene.mushrooms[0]
+    grip = CFG.harvest.plan_force_margin * CFG.gripper.f_safe_N
+    compliant = CFG.harvest.grasp_centring_m_per_N_s
+    assert compliant > 0.0                                   # the default
+
+    def close(cfg: Config, miss_m: float, segment: Segment | None = None) -> tuple[float, Segment, np.ndarray]:
+        with RealWorld(scene, cfg) as world:
+            q = _hand_round_the_cap(world, spec, miss_m)
+            seg = segment or Segment("close", np.array([0.0, 1e-3]), np.stack([q] * 2), np.zeros((2, 7)),
+                                     grip_N=np.full(2, grip), hold_s=0.45, centre=True)
+            world.execute([seg], ExecutionLog())
+            with world.judging():
+                assert world.take_record().peak_grip_N[0] < CFG.gripper.f_safe_N
+                return world.apex_shift_mm(0), world.as_run[0], world.apexes()[0]
+
+    rigid = CFG.replace(harvest={"grasp_centring_m_per_N_s": 0.0})
+    for miss_m in (0.003, -0.003):
+        shift_mm, ran, apex = close(CFG, miss_m)
+        assert shift_mm < 0.5
+        assert ran.notes["centred_mm"] == pytest.approx(-miss_m * 1e3, abs=0.5)
+        assert not ran.centre and len(ran.t) == round(0.451 / CFG.sim.physics_dt_s) + 1
+        assert close(rigid, miss_m)[0] > 2.5
+    _, replayed, again = close(rigid, miss_m, ran)
+    assert np.array_equal(again, apex) and replayed is ran   # nothing to shift: run as it is
+    shift_mm, ran, _ = close(CFG, 0.0)
+    assert shift_mm < 0.3 and abs(ran.notes["centred_mm"]) < 0.3
 
 
 def test_the_hand_closes_on_a_cap_slowly_enough_that_the_impact_does_not_bruise_it() -> None:

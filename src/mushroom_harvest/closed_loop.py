@@ -121,6 +121,11 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
         velocity = np.zeros(3)
         q_cmd = np.asarray(world.q_target, dtype=float).copy()
         follower = JointFollower(q_cmd, dt)
+        # a compliant close (robot.world.RealWorld.close_centred) moved the real hand onto the cap's
+        # centre, which the master has where perception put it: its hand follows the real one less that
+        close = next((seg for seg in reversed(executed) if seg.name == "close"), None)
+        centring = np.zeros(3) if close is None else \
+            np.asarray(model.fk(close.q[-1]).position) - np.asarray(model.fk(close.q[0]).position)
         prev = model.fk(world.sense().q_rad)
         prev_tcp = prev.position + TCP_OFFSET_M * z_axis(prev.orientation)
         grasp_z, risen, freed_rise = float(prev_tcp[2]), 0.0, freed_rise_m(plan_cfg)
@@ -181,7 +186,7 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
             accel, velocity = (twist[:3] - velocity) / dt, twist[:3]
             prev, prev_tcp = hand, real_tcp
             risen = max(risen, float(real_tcp[2]) - grasp_z)
-            q = master.follow(hand.position, hand.orientation, twist, grip)
+            q = master.follow(hand.position - centring, hand.orientation, twist, grip)
             if q[Q["attached"]] < 0.5 and not narrowed:
                 mppi, narrowed = after_detach(mppi, plan_cfg, seed, action), True
             # the flange reading also carries the force that accelerates the hand itself: taken out
@@ -210,8 +215,8 @@ def closed_loop_uproot(world: Any, model: Any, master_scene: Scene, target_id: i
                 survived = float(fail.von_mises_Pa) if fail is not None else master.yield_stress_Pa
                 master.restore(before_fail)
                 master.set_yield_stress(np.inf)
-                for path in since_fail:   # catch up with the real hand, the root holding as the real one did
-                    q = master.follow(*path)
+                for pos, *rest in since_fail:   # catch up with the real hand, the root holding as the real one did
+                    q = master.follow(pos - centring, *rest)
                     survived = max(survived, float(q[Q["von_mises_Pa"]]))
                 # the real root survived every stress of that path (as the master computes it), the
                 # failure's included, which exceeded the S_y the master had

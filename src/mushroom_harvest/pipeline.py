@@ -113,6 +113,7 @@ class Pick:
     max_tracking_error_rad: float = 0.0
     segments_s: dict[str, float] = field(default_factory=dict)   # duration of each executed segment
     uproot_stretch: float = 1.0          # time stretch the arm's limits forced on the plan's uproot
+    centred_mm: float | None = None      # how far the compliant close moved the hand across its fingers (mm)
     real_detach_s: float | None = None   # when the target's root failed, s after the uproot began
     times_s: dict[str, float] = field(default_factory=dict)
     robot_s: float = 0.0                 # simulated time the arm moved (s)
@@ -838,8 +839,8 @@ class HarvestLoop:
         if self.cfg.harvest.uproot_control == "closed-loop":
             executed, marks = self.closed_loop(pick, motion, log)
         else:
-            executed = motion.segments
-            marks = world.execute(executed, log, self.frame, pick.sensed)
+            marks = world.execute(motion.segments, log, self.frame, pick.sensed)
+            executed = world.as_run   # as commanded: a compliant close moved the hand (robot.world)
         pick.times_s["execute_wall"] = time.perf_counter() - t0
         self._ran(pick, executed, log)
         self.sensed_verdict(pick, target.apex)
@@ -856,6 +857,8 @@ class HarvestLoop:
         pick.robot_s += log.sim_s
         pick.uproot_stretch = next((round(seg.notes.get("time_stretch", 1.0), 4) for seg in executed
                                     if seg.name == "uproot"), 1.0)
+        pick.centred_mm = next((round(seg.notes["centred_mm"], 3) for seg in executed if "centred_mm" in seg.notes),
+                               pick.centred_mm)
 
     def closed_loop(self, pick: Pick, motion: Motion, log: Any) -> tuple[list[Any], list[tuple[str, float]]]:
         """The pick with a closed-loop uproot (``closed_loop``): approach, descent and close as
@@ -867,8 +870,8 @@ class HarvestLoop:
 
         world, cfg = self.world, self.cfg
         upto = next(i for i, seg in enumerate(motion.segments) if seg.name == "uproot")
-        executed = list(motion.segments[:upto])
-        marks = world.execute(executed, log, self.frame, pick.sensed)
+        marks = world.execute(motion.segments[:upto], log, self.frame, pick.sensed)
+        executed = list(world.as_run)
         marks.append(("uproot", world.sim.time_s))
         target = motion.target_spec
         others = [s for s in motion.master.mushrooms if s.id != target.id]
@@ -891,7 +894,7 @@ class HarvestLoop:
                 except UnreachableError:
                     carry = []
         marks += world.execute(carry, log, self.frame, pick.sensed)
-        return executed + carry, marks
+        return executed + world.as_run, marks
 
     def sensed_verdict(self, pick: Pick, apex: np.ndarray) -> None:
         """The robot's own verdict from its readings (module docstring); the rescan settles a pick

@@ -438,7 +438,8 @@ def pick_segments(model: ArmModel, q_now: np.ndarray, plan: UprootPlan, target: 
                                    casing_margin_m=0.5 * h.finger_casing_clearance_m))
     q_grasp = segments[-1].q[-1]
     segments.append(Segment("close", np.array([0.0, 1e-3]), np.stack([q_grasp] * 2), np.zeros((2, 7)),
-                            grip_N=np.full(2, plan.initial_grip_N), hold_s=close_hold_s(plan, target, cfg)))
+                            grip_N=np.full(2, plan.initial_grip_N), hold_s=close_hold_s(plan, target, cfg),
+                            centre=True))
     # uproot: the plan's poses at its own control times
     dt = float(np.median(np.diff(plan.grip_t_s))) if len(plan.grip_t_s) > 1 else cfg.sim.control_dt_s
     t_plan = np.arange(0.0, uproot_end_s(plan, cfg) + 1e-9, dt)

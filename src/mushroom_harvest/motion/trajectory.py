@@ -57,6 +57,7 @@ class Segment:
     hold_s: float = 0.0               # wait at the end (hand settling, a drop)
     notes: dict[str, float] = field(default_factory=dict)
     qdd: np.ndarray | None = None     # (n, 7); None: from finite differences of qd
+    centre: bool = False              # a close the robot may run compliant (robot.world.RealWorld.close_centred)
 
     def __post_init__(self) -> None:
         if self.qdd is None:

@@ -24,13 +24,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..config import Config
-from ..panda import ARM_JOINTS, PARK_Q
+from ..panda import ARM_JOINTS, LIMITS, PARK_Q
 from ..scene import Scene
 from ..sim.bullet import Pose
 from ..sim.gripper import FINGERS, Gripper
@@ -46,7 +47,22 @@ BIN_ABOVE_WALL_M = 0.05   # a mushroom at rest this far above the bin's walls st
 FALLING_M_S = 0.05        # a released cap sinking faster than this is falling (``RealWorld.in_bin``)
 BIN_RGBA = (0.2, 0.45, 0.7, 1.0)
 GRAVITY_M_S2 = 9.81
+# the fingertip sensors' difference that steers a compliant close, low-passed with this time constant
+# (s): a finger pushing a rooted cap touches it only every few physics steps (the cap springs off and
+# back), and a sensor this slow (16 Hz bandwidth) reads the mean push instead of the flicker
+SENSOR_FILTER_S = 0.01
+BEARING_N = 0.1               # both fingertip sensors (low-passed) above this: the fingers hold the cap
+CENTRING_ACCEL_M_S2 = 3.0     # the compliant close's sideways hand motion: acceleration and jerk limits,
+CENTRING_JERK_M_S3 = 2000.0   # far inside the Panda's Cartesian 13 m/s^2 and 6500 m/s^3
+CENTRING_MAX_M = 0.005        # and how far it may go: perception misses a cap's centre by 1-3 mm
+CENTRING_STOP_S = 0.05        # the hand is brought to rest this long before the close ends, whatever it feels
 MATERIAL_KEYS = ("young_modulus_Pa", "yield_stress_Pa", "cap_lateral_friction")
+
+
+def _sample_at(t: np.ndarray, tk: float) -> tuple[int, float]:
+    """The sample interval ``i`` of the times ``t`` that holds ``tk`` and the fraction ``s`` of it."""
+    i = int(np.clip(np.searchsorted(t, tk) - 1, 0, len(t) - 2))
+    return i, float(np.clip((tk - t[i]) / max(t[i + 1] - t[i], 1e-12), 0.0, 1.0))
 
 
 class TruthLockedError(RuntimeError):
@@ -121,6 +137,7 @@ class RealWorld:
         self._hand_weight_N = GRAVITY_M_S2 * (cfg.gripper.hand_mass_kg + 2 * cfg.gripper.finger_mass_kg)
         self.rest_apex = {m.spec.id: m.apex().copy() for m in self.sim.mushrooms}
         self.q_target = PARK_Q.copy()
+        self.as_run: list[Any] = []   # the segments of the last ``execute``, as commanded
         self.gripper.open()
         self.settle(0.2)
         self._record = TruthRecord()
@@ -145,32 +162,103 @@ class RealWorld:
         (per sample, total squeeze) is commanded when it changes. The robot's readings go into
         ``log`` (once per control period), the judge's force record is kept every physics step."""
         dt = self.sim.world.dt_s
-        per_control = self.sim.steps_per_control
         steps = round(float(t[-1] - t[0]) / dt)
         start = self.sim.time_s
         for k in range(1, steps + 1):
-            tk = t[0] + k * dt
-            i = int(np.clip(np.searchsorted(t, tk) - 1, 0, len(t) - 2))
-            s = float(np.clip((tk - t[i]) / max(t[i + 1] - t[i], 1e-12), 0.0, 1.0))
-            self.q_target = q[i] + s * (q[i + 1] - q[i])
-            self.arm.command(self.q_target, qd[i] + s * (qd[i + 1] - qd[i]))
-            if grip_N is not None:
-                g = float(grip_N[i])
-                if abs(g - self.gripper.grip_force_N) > 1e-9 or self.gripper.finger_target_m != 0.0:
-                    self.gripper.close(g)
-            _, freed = self.sim.step_physics()
-            fingers = self._record_forces(dt)
-            self._record.detached.extend(freed)
-            for i in freed:
-                self._record.detach_time_s[i] = self.sim.time_s
-            if log is not None and k % per_control == 0:
-                log.grip_trace.append((self.sim.time_s, float(fingers.sum())))
-                err = float(np.abs(self.arm.q() - self.q_target).max())
-                log.max_tracking_error_rad = max(log.max_tracking_error_rad, err)
-            if frame is not None:
-                frame()
+            i, s = _sample_at(t, t[0] + k * dt)
+            self._step(q[i] + s * (q[i + 1] - q[i]), qd[i] + s * (qd[i + 1] - qd[i]),
+                       None if grip_N is None else float(grip_N[i]), k, log, frame)
         if log is not None:
             log.sim_s += self.sim.time_s - start
+
+    def _step(self, q: np.ndarray, qd: np.ndarray, grip_N: float | None, k: int, log: ExecutionLog | None,
+              frame: Callable[[], None] | None) -> np.ndarray:
+        """One physics step under the joint command (q, qd) and the squeeze ``grip_N`` (None: as it
+        is); ``k``: the step's number in its segment (the log reads every control period). Returns
+        the fingertip sensors' readings after the step."""
+        dt = self.sim.world.dt_s
+        self.q_target = q
+        self.arm.command(q, qd)
+        if grip_N is not None and (abs(grip_N - self.gripper.grip_force_N) > 1e-9
+                                   or self.gripper.finger_target_m != 0.0):
+            self.gripper.close(grip_N)
+        _, freed = self.sim.step_physics()
+        fingers = self._record_forces(dt)
+        self._record.detached.extend(freed)
+        for i in freed:
+            self._record.detach_time_s[i] = self.sim.time_s
+        if log is not None and k % self.sim.steps_per_control == 0:
+            log.grip_trace.append((self.sim.time_s, float(fingers.sum())))
+            err = float(np.abs(self.arm.q() - self.q_target).max())
+            log.max_tracking_error_rad = max(log.max_tracking_error_rad, err)
+        if frame is not None:
+            frame()
+        return fingers
+
+    def close_centred(self, seg: Any, log: ExecutionLog | None = None,
+                      frame: Callable[[], None] | None = None) -> Any:
+        """Run a close segment (its grasp held for its whole duration, its hold included) with the hand
+        compliant across its closing axis until both fingers bear on the cap: the hand's sideways
+        velocity follows ``harvest.grasp_centring_m_per_N_s`` times the two fingertip sensors'
+        difference (low-passed, ``SENSOR_FILTER_S``), towards the finger that bears more, at most
+        twice ``harvest.grasp_speed_m_s``, within ``CENTRING_ACCEL_M_S2`` and ``CENTRING_JERK_M_S3``
+        and half the Panda's joint limits (Ruckig's velocity interface), and ``CENTRING_MAX_M`` from
+        the grasp. A cap the perceived
+        centre missed is so met by the nearer finger, which then stands while the hand brings the
+        other one to it, instead of pushing the cap aside with the whole squeeze (a rooted cap gives
+        way at about 0.07 N/mm). Once both fingers bear more than ``BEARING_N`` (or ``CENTRING_STOP_S``
+        before the close ends) the hand comes to rest and stays: held, the cap and the hand would
+        otherwise chatter against each other. Returns the close as commanded: 1 kHz samples, at
+        rest at both ends, the sideways shift in ``notes["centred_mm"]`` (+: towards the left finger)."""
+        from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+        from ..motion.trajectory import Segment
+
+        h = self.cfg.harvest
+        dt = self.sim.world.dt_s
+        n = round(seg.duration_s / dt)
+        q0 = np.asarray(seg.q[-1], dtype=float)
+        # the fingers close along the hand's y axis; the LEFT finger's pad lies on its + side
+        axis = Rotation.from_quat(self.gripper.pose().orientation).as_matrix()[:, 1]
+        per_m = self.arm.translation_step(q0, axis)
+        # the sideways limits, and half the Panda's joint limits through this configuration's lever
+        rad_per_m = np.maximum(np.abs(per_m), 1e-9)
+        v_max = min(2.0 * h.grasp_speed_m_s, 0.5 * float((LIMITS.velocity / rad_per_m).min()))
+        a_max = min(CENTRING_ACCEL_M_S2, 0.5 * float((LIMITS.acceleration / rad_per_m).min()))
+        j_max = min(CENTRING_JERK_M_S3, 0.5 * float((LIMITS.jerk / rad_per_m).min()))
+        otg, inp, out = Ruckig(1, dt), InputParameter(1), OutputParameter(1)
+        inp.control_interface = ControlInterface.Velocity
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v_max], [a_max], [j_max]
+        inp.current_position = inp.current_velocity = inp.current_acceleration = [0.0]
+        inp.target_acceleration = [0.0]
+        grip = float(seg.grip_N[-1])
+        t = np.arange(n + 1) * dt
+        x = np.zeros((n + 1, 3))                  # the sideways shift: position, velocity, acceleration
+        bearing, held = np.zeros(2), False
+        start = self.sim.time_s
+        for k in range(1, n + 1):
+            i, s = _sample_at(t, t[0] + k * dt)   # commanded as ``run`` commands these samples
+            q_k, qd_k = q0 + x[i:i + 2, 0, None] * per_m, x[i:i + 2, 1, None] * per_m
+            fingers = self._step(q_k[0] + s * (q_k[1] - q_k[0]), qd_k[0] + s * (qd_k[1] - qd_k[0]), grip, k,
+                                 log, frame)
+            if k == n:
+                break
+            bearing += min(1.0, dt / SENSOR_FILTER_S) * (fingers - bearing)
+            held = held or bool(bearing.min() > BEARING_N)
+            want = 0.0 if held or (n - k) * dt < CENTRING_STOP_S else \
+                float(np.clip(h.grasp_centring_m_per_N_s * (bearing[0] - bearing[1]), -v_max, v_max))
+            if abs(inp.current_position[0]) >= CENTRING_MAX_M and want * inp.current_position[0] > 0.0:
+                want = 0.0
+            inp.target_velocity = [want]
+            if otg.update(inp, out) not in (Result.Working, Result.Finished):
+                raise RuntimeError("Ruckig could not step the compliant close")
+            x[k + 1] = (out.new_position[0], out.new_velocity[0], out.new_acceleration[0])
+            out.pass_to_input(inp)
+        if log is not None:
+            log.sim_s += self.sim.time_s - start
+        return Segment(seg.name, t, q0 + x[:, :1] * per_m, x[:, 1:2] * per_m, grip_N=np.full(n + 1, grip),
+                       open_to_m=seg.open_to_m, qdd=x[:, 2:3] * per_m,
+                       notes={**seg.notes, "centred_mm": float(x[-1, 0]) * 1e3})
 
     @property
     def time_s(self) -> float:
@@ -184,18 +272,29 @@ class RealWorld:
                 sensed: dict[str, Any] | None = None) -> list[tuple[str, float]]:
         """Run a pick's segments (``robot.executor.Executor``; the same calls for a pick and for its
         replay); the robot's readings after the lift and just before the drop go into ``sensed``.
-        Returns the segments' start times."""
+        A segment marked ``centre`` (a pick's close) runs compliant (``close_centred``) where
+        ``harvest.grasp_centring_m_per_N_s`` > 0, and the segments after it follow the hand's
+        sideways shift. ``as_run`` keeps the segments as they were commanded, for a replay to run
+        as they are. Returns the segments' start times."""
         sensed = {} if sensed is None else sensed
         marks: list[tuple[str, float]] = []
+        self.as_run = []
+        offset = np.zeros(7)
         for seg in segments:
             if seg.name == "drop":
                 sensed["before_drop"] = self.sense().to_dict()
             marks.append((seg.name, self.sim.time_s))
             if seg.open_to_m is not None:
                 self.gripper.open(seg.open_to_m)
-            self.run(seg.t, seg.q, seg.qd, seg.grip_N, log, frame)
-            if seg.hold_s > 0:
-                self.settle(seg.hold_s, log, frame)
+            if seg.centre and self.cfg.harvest.grasp_centring_m_per_N_s > 0:
+                ran = self.close_centred(replace(seg, q=seg.q + offset), log, frame)
+                offset = offset + ran.q[-1] - ran.q[0]
+            else:
+                ran = replace(seg, q=seg.q + offset, centre=False) if offset.any() else seg
+                self.run(ran.t, ran.q, ran.qd, ran.grip_N, log, frame)
+                if seg.hold_s > 0:
+                    self.settle(seg.hold_s, log, frame)
+            self.as_run.append(ran)
             if seg.name == "lift":
                 sensed["after_lift"] = self.sense().to_dict()
         return marks

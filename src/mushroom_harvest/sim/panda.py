@@ -75,3 +75,18 @@ class PandaArm:
 
     def hand_pose(self) -> Pose:
         return self.body.link_pose(HAND_LINK)
+
+    def translation_step(self, q: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """The joint motion (rad) that moves the hand one metre along the world ``direction`` at the
+        arm configuration ``q`` without turning it: the least-norm solution of J dq = (direction, 0),
+        J the hand's 6x7 geometric Jacobian (PyBullet's), valid for small moves about ``q``."""
+        p = self.world.p
+        movable = [j for j in range(p.getNumJoints(self.body.uid)) if p.getJointInfo(self.body.uid, j)[2]
+                   != pybullet.JOINT_FIXED]
+        positions = [float(q[ARM_JOINTS.index(j)]) if j in ARM_JOINTS else p.getJointState(self.body.uid, j)[0]
+                     for j in movable]
+        zeros = [0.0] * len(movable)
+        lin, ang = p.calculateJacobian(self.body.uid, HAND_LINK, [0.0, 0.0, 0.0], positions, zeros, zeros)
+        arm = [movable.index(j) for j in ARM_JOINTS]
+        jac = np.vstack([np.asarray(lin)[:, arm], np.asarray(ang)[:, arm]])
+        return np.linalg.pinv(jac) @ np.concatenate([np.asarray(direction, dtype=float), np.zeros(3)])
