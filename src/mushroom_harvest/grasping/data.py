@@ -220,13 +220,6 @@ def write_scene(root: Path, k: int, arrays: dict[str, np.ndarray]) -> Path:
     return path
 
 
-def generate_scene(k: int, root: Path, recipe: DataRecipe, seed: int, cfg: Config) -> dict[str, float]:
-    """Make, scan and label scene ``k`` and write ``scene_k.npz``. Returns timings and counts."""
-    arrays, stats = label_scene(k, recipe, seed, cfg)
-    write_scene(root, k, arrays)
-    return stats
-
-
 def generate(root: str | Path, recipe: DataRecipe, seed: int = 0, workers: int = 1, cfg: Config | None = None,
              progress: Callable[[str], None] | None = None, ray: str | None = None) -> dict[str, object]:
     """Generate (or resume) a data set in ``root``: the scenes not yet on disk, one task per scene
