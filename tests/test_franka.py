@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from mushroom_harvest.robot.franka import (
+    DEFAULT_GRIPPER_SPEED_M_S,
     FrankaLibraryMissingError,
     SqueezeRefusedError,
     check_limits,
@@ -331,6 +332,24 @@ def test_a_squeeze_the_hand_can_do_is_a_grasp(tmp_path: Path) -> None:
     assert grasps[0].tick == stream.segment_start_tick[2] and grasps[0].epsilon_outer_m == 0.06
     with pytest.raises(SqueezeRefusedError, match="above the Franka Hand's continuous 70 N"):
         controller_stream(load_trajectory(_write(tmp_path, _document(grip_N=80.0), "pick_01")))
+
+
+def test_the_hand_closes_at_the_speed_the_file_was_planned_for(tmp_path: Path) -> None:
+    """``gripper.grasp_speed_m_s`` (what ``harvest.grasp_speed_m_s`` timed the close's hold for) sets
+    the hand's speed; an explicit speed overrides it; a file without it gets the default, and a
+    non-positive one is refused at load."""
+    doc = _document(grip_N=40.0)
+    plain = controller_stream(load_trajectory(_write(tmp_path, doc)))
+    doc["gripper"]["grasp_speed_m_s"] = 0.01
+    traj = load_trajectory(_write(tmp_path, doc, "pick_01"))
+    assert traj.grasp_speed_m_s == 0.01
+    assert trajectory_to_dict(traj)["gripper"]["grasp_speed_m_s"] == 0.01
+    assert {c.speed_m_s for c in plain.gripper_commands} == {DEFAULT_GRIPPER_SPEED_M_S}
+    assert {c.speed_m_s for c in controller_stream(traj).gripper_commands} == {0.01}
+    assert {c.speed_m_s for c in controller_stream(traj, gripper_speed_m_s=0.03).gripper_commands} == {0.03}
+    doc["gripper"]["grasp_speed_m_s"] = 0.0
+    with pytest.raises(ValueError, match=r"gripper\.grasp_speed_m_s 0\.0 is not positive"):
+        load_trajectory(_write(tmp_path, doc, "pick_02"))
 
 
 def test_controller_stream_at_another_rate(tmp_path: Path) -> None:

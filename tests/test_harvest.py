@@ -97,6 +97,7 @@ def test_export_plans_every_mushroom_of_one_scan_and_runs_nothing(tmp_path) -> N
     docs = [assert_runnable(tmp_path / f"pick_0{i}" / "trajectory.json") for i in (1, 2)]
     last = np.asarray(docs[0]["segments"][-1]["q_rad"][-1])
     assert np.allclose(docs[1]["segments"][0]["q_rad"][0], last, atol=1e-9)   # the second starts there
+    assert all(d["gripper"]["grasp_speed_m_s"] == cfg.harvest.grasp_speed_m_s for d in docs)   # the close's timing
     assert not any(m["harvested"] for m in s["mushrooms"])
     with pytest.raises(ConfigError, match="cannot be exported"):   # it re-plans from sensing: nothing to export
         harvest(scene, cfg.replace(harvest={"uproot_control": "closed-loop"}), executor="export")

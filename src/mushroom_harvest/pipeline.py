@@ -489,7 +489,8 @@ class RunRecorder:
 
         folder = self._folder(pick)
         folder.mkdir(parents=True, exist_ok=True)
-        doc = trajectory_document(segments, waypoints, cfg.gripper.max_opening_m, cfg.gripper.f_safe_N, target)
+        doc = trajectory_document(segments, waypoints, cfg.gripper.max_opening_m, cfg.gripper.f_safe_N, target,
+                                  cfg.harvest.grasp_speed_m_s)
         write_atomic(folder / "trajectory.json", json.dumps(doc, separators=(",", ":")))
         pick.files["trajectory"] = f"{folder.name}/trajectory.json"
 

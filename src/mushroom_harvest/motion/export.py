@@ -7,7 +7,7 @@ Format 1 (every number SI: rad, rad/s, rad/s^2, N, m, s)::
      "sample_dt_s": 0.001,
      "limits": {"position_lower_rad", "position_upper_rad", "velocity_rad_s", "acceleration_rad_s2",
                 "jerk_rad_s3"},                      # the Panda's datasheet values, 7 each
-     "gripper": {"max_opening_m", "f_safe_N"},
+     "gripper": {"max_opening_m", "f_safe_N", "grasp_speed_m_s"},   # the last optional (older files)
      "segments": [{"name", "t_s": [n], "q_rad": [n][7], "qd_rad_s": [n][7], "qdd_rad_s2": [n][7],
                    "grip_N": [n] or null, "open_to_m": float or null, "hold_s": float,
                    "notes": {...}}, ...],           # the uproot's: time_stretch, blend_s, blend_offset_mm
@@ -23,6 +23,8 @@ are there for a stack that re-times the uproot itself: the open-loop uproot's jo
 them with their corners blended (``notes.blend_s``, lagging them by half of it, ``blend_offset_mm``
 off their polyline) and stretched in time by ``notes.time_stretch``; a closed-loop uproot re-planned
 as it went, so its file has none (its samples are what ran).
+``gripper.grasp_speed_m_s``: the fingers' speed when the hand closes on a cap
+(``harvest.grasp_speed_m_s``; the close's hold is timed for it), which the robot adapter sends.
 ``target``: the perceived mushroom the pick is for (its cap's width is where the fingers meet it,
 for a hand that can only be told a width) and the hand's opening before it closes.
 
@@ -67,7 +69,8 @@ def merge_periods(segments: Sequence[Segment]) -> list[Segment]:
 
 
 def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoint], max_opening_m: float,
-                        f_safe_N: float, target: dict[str, Any] | None = None) -> dict[str, Any]:
+                        f_safe_N: float, target: dict[str, Any] | None = None,
+                        grasp_speed_m_s: float | None = None) -> dict[str, Any]:
     """The ``trajectory.json`` document of a pick (module docstring)."""
     segs = []
     for seg in merge_periods(segments):
@@ -81,7 +84,8 @@ def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoin
             "limits": {"position_lower_rad": LIMITS.lower.tolist(), "position_upper_rad": LIMITS.upper.tolist(),
                        "velocity_rad_s": LIMITS.velocity.tolist(), "acceleration_rad_s2": LIMITS.acceleration.tolist(),
                        "jerk_rad_s3": LIMITS.jerk.tolist()},
-            "gripper": {"max_opening_m": max_opening_m, "f_safe_N": f_safe_N},
+            "gripper": {"max_opening_m": max_opening_m, "f_safe_N": f_safe_N,
+                        **({} if grasp_speed_m_s is None else {"grasp_speed_m_s": grasp_speed_m_s})},
             "segments": segs,
             "uproot_waypoints": [{"t_s": round(w.t - t0, 6), "position_m": _rows(w.position),
                                   "orientation_xyzw": _rows(w.orientation)} for w in waypoints],

@@ -89,6 +89,7 @@ QD_CONSISTENCY_FRACTION = 0.01
 
 HAND_MIN_GRASP_FORCE_N = 30.0    # the least the Franka Hand's grasp applies (libfranka maintainers, module docstring)
 HAND_CONTINUOUS_FORCE_N = 70.0   # the Franka Hand's continuous grasp force
+DEFAULT_GRIPPER_SPEED_M_S = 0.02   # the hand's speed for a file that does not say (the default harvest.grasp_speed_m_s)
 GRASP_EPSILON_M = 0.005          # libfranka's default grasp tolerance band
 INSTALL_HINT = "pip install panda-python"
 
@@ -151,6 +152,7 @@ class Trajectory:
     segments: tuple[Segment, ...]
     uproot_waypoints: tuple[UprootWaypoint, ...] = ()
     joint_names: tuple[str, ...] = JOINT_NAMES
+    grasp_speed_m_s: float | None = None   # the fingers' closing speed the pick was planned for; None: not given
 
     @property
     def motion_s(self) -> float:
@@ -207,6 +209,11 @@ def trajectory_from_dict(data: Any, source: str = "<trajectory>") -> Trajectory:
     f_safe_N = _number(gripper.get("f_safe_N"), "gripper.f_safe_N", fail)
     if max_opening_m <= 0.0 or f_safe_N <= 0.0:
         raise fail("gripper.max_opening_m and gripper.f_safe_N must be positive")
+    grasp_speed_m_s = None
+    if gripper.get("grasp_speed_m_s") is not None:
+        grasp_speed_m_s = _number(gripper["grasp_speed_m_s"], "gripper.grasp_speed_m_s", fail)
+        if grasp_speed_m_s <= 0.0:
+            raise fail(f"gripper.grasp_speed_m_s {grasp_speed_m_s} is not positive")
     raw_segments = data.get("segments")
     if not isinstance(raw_segments, list) or not raw_segments:
         raise fail("segments is missing or empty")
@@ -223,7 +230,8 @@ def trajectory_from_dict(data: Any, source: str = "<trajectory>") -> Trajectory:
                            f"{CONTINUITY_TOL_RAD:g} rad (a discontinuity)")
         segments.append(seg)
     waypoints = _waypoints(data.get("uproot_waypoints", []), fail)
-    return Trajectory(source, dt, limits, max_opening_m, f_safe_N, tuple(segments), waypoints)
+    return Trajectory(source, dt, limits, max_opening_m, f_safe_N, tuple(segments), waypoints,
+                      grasp_speed_m_s=grasp_speed_m_s)
 
 
 def trajectory_to_dict(traj: Trajectory) -> dict[str, Any]:
@@ -234,7 +242,8 @@ def trajectory_to_dict(traj: Trajectory) -> dict[str, Any]:
         "joint_names": list(traj.joint_names),
         "sample_dt_s": traj.sample_dt_s,
         "limits": {key: getattr(lim, key).tolist() for key in LIMIT_KEYS},
-        "gripper": {"max_opening_m": traj.max_opening_m, "f_safe_N": traj.f_safe_N},
+        "gripper": {"max_opening_m": traj.max_opening_m, "f_safe_N": traj.f_safe_N,
+                    **({} if traj.grasp_speed_m_s is None else {"grasp_speed_m_s": traj.grasp_speed_m_s})},
         "segments": [{"name": s.name, "t_s": s.t_s.tolist(), "q_rad": s.q_rad.tolist(), "qd_rad_s": s.qd_rad_s.tolist(),
                       "qdd_rad_s2": s.qdd_rad_s2.tolist(), "grip_N": None if s.grip_N is None else s.grip_N.tolist(),
                       "open_to_m": s.open_to_m, "hold_s": s.hold_s} for s in traj.segments],
@@ -544,7 +553,7 @@ class ControllerStream:
 
 
 def controller_stream(traj: Trajectory, rate_hz: float = 1000.0, *, squeeze: Literal["force", "width"] = "force",
-                      contact_width_m: float | None = None, gripper_speed_m_s: float = 0.02,
+                      contact_width_m: float | None = None, gripper_speed_m_s: float | None = None,
                       hand_min_force_N: float = HAND_MIN_GRASP_FORCE_N,
                       hand_max_force_N: float = HAND_CONTINUOUS_FORCE_N) -> ControllerStream:
     """Expand ``traj`` into the ticks a joint position controller at ``rate_hz`` receives (``ControllerStream``).
@@ -556,11 +565,15 @@ def controller_stream(traj: Trajectory, rate_hz: float = 1000.0, *, squeeze: Lit
     holds (a force the hand cannot change mid-grasp: later, different values are only noted). ``squeeze="force"``
     sends a force ``grasp`` and raises ``SqueezeRefusedError`` for a squeeze outside [``hand_min_force_N``,
     ``hand_max_force_N``]; ``squeeze="width"`` sends a ``move`` to ``contact_width_m`` instead, for every squeeze
-    (the squeeze is then not force-controlled: the bruise limit is not enforced by the hand)."""
+    (the squeeze is then not force-controlled: the bruise limit is not enforced by the hand). The hand moves at
+    ``gripper_speed_m_s``; None: the file's ``gripper.grasp_speed_m_s`` (the speed its close was timed for), else
+    ``DEFAULT_GRIPPER_SPEED_M_S``."""
     if rate_hz <= 0.0:
         raise ValueError(f"rate_hz must be positive, got {rate_hz}")
     if squeeze not in ("force", "width"):
         raise ValueError(f"squeeze must be 'force' or 'width', got {squeeze!r}")
+    if gripper_speed_m_s is None:
+        gripper_speed_m_s = traj.grasp_speed_m_s if traj.grasp_speed_m_s is not None else DEFAULT_GRIPPER_SPEED_M_S
     if gripper_speed_m_s <= 0.0:
         raise ValueError(f"gripper_speed_m_s must be positive, got {gripper_speed_m_s}")
     if contact_width_m is not None and not 0.0 < contact_width_m <= traj.max_opening_m:
@@ -681,7 +694,7 @@ class RunPlan:
 def run_on_panda(path: str | Path, robot_ip: str, *, speed_scale: float = 1.0, dry_run: bool = False,
                  squeeze: Literal["force", "width"] = "force", contact_width_m: float | None = None,
                  fractions: float | Mapping[str, float] | Any = 1.0, rate_hz: float = 1000.0,
-                 start_speed_factor: float = 0.1, gripper_speed_m_s: float = 0.02,
+                 start_speed_factor: float = 0.1, gripper_speed_m_s: float | None = None,
                  hand_min_force_N: float = HAND_MIN_GRASP_FORCE_N,
                  echo: Callable[[str], None] | None = print) -> RunPlan:
     """Run the pick in ``path`` on the Panda at ``robot_ip`` (panda-python), or with ``dry_run`` only plan it.
@@ -791,6 +804,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--dry-run", action="store_true")
     run.add_argument("--squeeze", choices=("force", "width"), default="force")
     run.add_argument("--contact-width-m", type=float, default=None)
+    run.add_argument("--gripper-speed-m-s", type=float, default=None,
+                     help="the hand's speed (default: the file's gripper.grasp_speed_m_s, else 0.02)")
     args = parser.parse_args(argv)
     if args.command == "check":
         failed = 0
@@ -806,7 +821,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1 if failed else 0
     try:
         run_on_panda(args.file, args.robot_ip, speed_scale=args.speed_scale, dry_run=args.dry_run,
-                     squeeze=args.squeeze, contact_width_m=args.contact_width_m)
+                     squeeze=args.squeeze, contact_width_m=args.contact_width_m,
+                     gripper_speed_m_s=args.gripper_speed_m_s)
     except (ValueError, ImportError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
