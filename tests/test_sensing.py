@@ -116,21 +116,21 @@ def _hand_round_the_cap(world: RealWorld, spec: object, miss_m: float = 0.0) -> 
 
 
 def test_a_compliant_close_centres_the_hand_on_a_cap_the_perceived_centre_missed() -> None:
-    """The real world's close runs with the hand compliant across its closing axis
-    (``harvest.grasp_centring_m_per_N_s``): a hand 3 mm off the cap's centre, either way, moves onto
-    it as the nearer finger touches, and the cap's apex moves under 0.5 mm; a rigid hand (0) pushes
-    it 2.5 mm or more aside (measured: 4.4-4.8 mm rigid, 0.19-0.20 mm compliant). With the hand on
-    the centre it stays within 0.3 mm (0.17 mm either way). No close bruises (peaks 2.6-2.8 N
-    against f_safe 3 N). Replayed as commanded (``as_run``) in a fresh world, without the
-    compliance, the close brings the cap to the same place to the last bit, as a resume needs."""
+    """The real world's close can run with the hand compliant across its closing axis
+    (``harvest.grasp_centring_m_per_N_s`` = 30; the default, 0, is rigid): a hand 3 mm off the cap's
+    centre, either way, moves onto it as the nearer finger touches, and the cap's apex moves under
+    0.5 mm; a rigid hand pushes it 2.5 mm or more aside (measured: 4.4-4.8 mm rigid, 0.19-0.20 mm
+    compliant). With the hand on the centre it stays within 0.3 mm (0.17 mm either way). No close
+    bruises (peaks 2.6-2.8 N against f_safe 3 N). Replayed as commanded (``as_run``) in a fresh
+    world, without the compliance, the close brings the cap to the same place to the last bit, as a
+    resume needs."""
     from mushroom_harvest.motion.trajectory import Segment
     from mushroom_harvest.robot.executor import ExecutionLog
 
     scene = single_mushroom_scene()
     spec = scene.mushrooms[0]
     grip = CFG.harvest.plan_force_margin * CFG.gripper.f_safe_N
-    compliant = CFG.harvest.grasp_centring_m_per_N_s
-    assert compliant > 0.0                                   # the default
+    compliant = CFG.replace(harvest={"grasp_centring_m_per_N_s": 30.0})
 
     def close(cfg: Config, miss_m: float, segment: Segment | None = None) -> tuple[float, Segment, np.ndarray]:
         with RealWorld(scene, cfg) as world:
@@ -142,16 +142,17 @@ def test_a_compliant_close_centres_the_hand_on_a_cap_the_perceived_centre_missed
                 assert world.take_record().peak_grip_N[0] < CFG.gripper.f_safe_N
                 return world.apex_shift_mm(0), world.as_run[0], world.apexes()[0]
 
-    rigid = CFG.replace(harvest={"grasp_centring_m_per_N_s": 0.0})
+    rigid = CFG                                              # the default: 0
+    assert rigid.harvest.grasp_centring_m_per_N_s == 0.0
     for miss_m in (0.003, -0.003):
-        shift_mm, ran, apex = close(CFG, miss_m)
+        shift_mm, ran, apex = close(compliant, miss_m)
         assert shift_mm < 0.5
         assert ran.notes["centred_mm"] == pytest.approx(-miss_m * 1e3, abs=0.5)
         assert not ran.centre and len(ran.t) == round(0.451 / CFG.sim.physics_dt_s) + 1
         assert close(rigid, miss_m)[0] > 2.5
     _, replayed, again = close(rigid, miss_m, ran)
     assert np.array_equal(again, apex) and replayed is ran   # nothing to shift: run as it is
-    shift_mm, ran, _ = close(CFG, 0.0)
+    shift_mm, ran, _ = close(compliant, 0.0)
     assert shift_mm < 0.3 and abs(ran.notes["centred_mm"]) < 0.3
 
 

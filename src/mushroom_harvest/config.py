@@ -489,10 +489,12 @@ class HarvestConfig:
               "m v / dt to the squeeze for a physics step, 0.75 N per finger at the 0.05 m/s the fingers open at; "
               "that bruised a 52 mm cap started at 2.27 N (3.09 N for 1 ms)", 0.0, 1.0)
     grasp_centring_m_per_N_s: float = _field(
-        30.0, "the real world's hand, while it closes on a cap, moves across its closing axis towards the finger "
+        0.0, "the real world's hand, while it closes on a cap, moves across its closing axis towards the finger "
              "that bears more at this speed per newton of the two fingertip sensors' difference (m/(N s); "
              "robot.world.RealWorld.close_centred): a compliant close that centres the hand on a cap its "
-             "perceived centre missed. 0: the hand stays where the plan put it", 0.0, 100.0, lo_open=False)
+             "perceived centre missed (30 does: README, 'The gripper'). 0, the default: the hand stays where "
+             "the plan put it; on rough beds 30 harvested no more ready caps and tore out more pins",
+        0.0, 100.0, lo_open=False)
     carry_grip_N: float = _field(
         2.0, "least squeeze on a freed mushroom while the arm lifts and carries it to the bin (N); the plan's "
              "last grip where higher (the transport shakes it more than the plan's slow lift); also in the uproot "
