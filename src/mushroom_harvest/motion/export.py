@@ -7,7 +7,7 @@ Format 1 (every number SI: rad, rad/s, rad/s^2, N, m, s)::
      "sample_dt_s": 0.001,
      "limits": {"position_lower_rad", "position_upper_rad", "velocity_rad_s", "acceleration_rad_s2",
                 "jerk_rad_s3"},                      # the Panda's datasheet values, 7 each
-     "gripper": {"max_opening_m", "f_safe_N", "grasp_speed_m_s"},   # the last optional (older files)
+     "gripper": {"max_opening_m", "f_safe_N", "grasp_speed_m_s"},   # the last: absent in older files
      "segments": [{"name", "t_s": [n], "q_rad": [n][7], "qd_rad_s": [n][7], "qdd_rad_s2": [n][7],
                    "grip_N": [n] or null, "open_to_m": float or null, "hold_s": float,
                    "notes": {...}}, ...],           # the uproot's: time_stretch, blend_s, blend_offset_mm
@@ -69,8 +69,7 @@ def merge_periods(segments: Sequence[Segment]) -> list[Segment]:
 
 
 def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoint], max_opening_m: float,
-                        f_safe_N: float, target: dict[str, Any] | None = None,
-                        grasp_speed_m_s: float | None = None) -> dict[str, Any]:
+                        f_safe_N: float, target: dict[str, Any] | None, grasp_speed_m_s: float) -> dict[str, Any]:
     """The ``trajectory.json`` document of a pick (module docstring)."""
     segs = []
     for seg in merge_periods(segments):
@@ -84,8 +83,7 @@ def trajectory_document(segments: Sequence[Segment], waypoints: Sequence[Waypoin
             "limits": {"position_lower_rad": LIMITS.lower.tolist(), "position_upper_rad": LIMITS.upper.tolist(),
                        "velocity_rad_s": LIMITS.velocity.tolist(), "acceleration_rad_s2": LIMITS.acceleration.tolist(),
                        "jerk_rad_s3": LIMITS.jerk.tolist()},
-            "gripper": {"max_opening_m": max_opening_m, "f_safe_N": f_safe_N,
-                        **({} if grasp_speed_m_s is None else {"grasp_speed_m_s": grasp_speed_m_s})},
+            "gripper": {"max_opening_m": max_opening_m, "f_safe_N": f_safe_N, "grasp_speed_m_s": grasp_speed_m_s},
             "segments": segs,
             "uproot_waypoints": [{"t_s": round(w.t - t0, 6), "position_m": _rows(w.position),
                                   "orientation_xyzw": _rows(w.orientation)} for w in waypoints],
