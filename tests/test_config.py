@@ -50,6 +50,8 @@ def test_yaml_round_trip(tmp_path: Path) -> None:
     ({"mppi": {"rollout_physics_dt_s": 0.003}}, ["mppi.rollout_physics_dt_s", "0.003", "divide"]),
     ({"mppi": {"rollout_physics_dt_s": 0.0005}}, ["mppi.rollout_physics_dt_s", "at least sim.physics_dt_s"]),
     ({"cost": {"force_measure": "peak"}}, ["cost.force_measure", "peak", "contact_and_command"]),
+    ({"harvest": {"trace_contacts": "yes"}}, ["harvest.trace_contacts", "'yes'", "true or false"]),
+    ({"harvest": {"trace_contacts": 1}}, ["harvest.trace_contacts", "1", "true or false"]),
 ])
 def test_bad_values_are_rejected_with_one_line(data: dict, must_name: list[str]) -> None:
     with pytest.raises(ConfigError) as info:
@@ -88,6 +90,7 @@ def test_perception_is_a_section_of_the_one_configuration() -> None:
 
     text = describe()
     assert "perception:" in text and "\n  scan:\n" in text and "    views: 6" in text
+    assert "  trace_contacts: false " in text and text.count("[true or false]") >= 1
     cfg = Config.from_dict({"perception": {"scan": {"views": 4}, "noise": {"model": "none"}}})
     assert cfg.perception.scan.views == 4 and cfg.perception.noise.model == "none"
     moved = cfg.replace(perception={"scan": {"radius_m": 0.5}})

@@ -35,7 +35,7 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
     from mushroom_harvest.pipeline import harvest
     from mushroom_harvest.report.recording import summarize
 
-    cfg = CFG.replace(mppi={"samples": 16, "horizon": 10})
+    cfg = CFG.replace(mppi={"samples": 16, "horizon": 10}, harvest={"trace_contacts": True})
     result = harvest(_small_bed(), cfg, seed=0, out=tmp_path, workers=1, rerun=tmp_path / "run.rrd")
     s = result.summary()
     rec = summarize(tmp_path / "run.rrd")        # read back with Rerun's own reader
@@ -60,6 +60,32 @@ def test_one_whole_pick_end_to_end(tmp_path) -> None:
     cycle = s["cycle_per_mushroom_s"]
     assert cycle["arm_motion"] == pytest.approx(first["robot_s"], abs=1e-3)
     assert sum(cycle["arm_motion_split"].values()) == pytest.approx(cycle["arm_motion"], abs=0.01)
+    assert_contact_trace(tmp_path, first)
+
+
+def assert_contact_trace(run, pick: dict) -> None:
+    """The judge's contact trace of a harvested pick on a flat bed (``harvest.trace_contacts``):
+    its finger forces peak where the judge's record does; the root fails when the judge says; in
+    the lift both fingers hold the cap on its rim band (heights above the underside within the
+    band, normals square to the axis), the grip at the band's middle having put them there."""
+    from mushroom_harvest.mushroom.geometry import margin_height
+    from mushroom_harvest.robot.contacts import load_trace
+
+    assert (run / pick["files"]["contacts_plot"]).stat().st_size > 0
+    tr = load_trace(run / pick["files"]["contacts"])
+    assert tr["mushroom_id"] == pick["true_id"]
+    both = tr["left_force_N"] + tr["right_force_N"]
+    assert both.max() == pytest.approx(pick["peak_grip_force_N"], abs=2e-3)
+    marks = tr["marks"]
+    freed = tr["t_s"][np.flatnonzero(tr["attached"] < 0.5)[0]]
+    assert freed == pytest.approx(marks["uproot"] + pick["real_detach_s"], abs=2e-3)
+    lift = (tr["t_s"] > marks["lift"]) & (tr["t_s"] < marks["retreat"])
+    assert lift.sum() > 100
+    band = margin_height(tr["cap_height_m"])
+    for side in ("left", "right"):
+        assert (tr[f"{side}_force_N"][lift] > 0.1).all(), side
+        assert tr[f"{side}_low_m"][lift].min() > -5e-4 and tr[f"{side}_high_m"][lift].max() < band + 5e-4, side
+        assert np.abs(tr[f"{side}_normal_along_axis"][lift]).max() < 0.15, side
 
 
 def assert_runnable(path, robot_s: float | None = None, waypoints: bool = True) -> dict:
@@ -328,18 +354,21 @@ def test_a_run_stopped_after_its_first_pick_keeps_its_records_and_resumes(tmp_pa
     made = json.loads((run / "run.json").read_text())
     assert made["status"] == "completed" and made["previous"][0]["status"] == "stopped"
     assert made["config"] == made["previous"][0]["config"]   # the resume ran with the record's configuration
-    # redo-pick: the last pick again, in a fresh world that replays the ones before it; a judge-only
-    # setting must reach the redo's configuration and leave the pick as it was
+    # redo-pick: the last pick again, in a fresh world that replays the ones before it; judge-only
+    # settings (what counts as disturbed, the contact trace) must reach the redo's configuration and
+    # leave the pick as it was
     last = done["picks"]
     assert last >= 2
     r = subprocess.run([sys.executable, "-m", "mushroom_harvest.cli", "redo-pick", str(run), "--pick", str(last),
-                        "--out", str(tmp_path / "redo"), "--workers", "1", "--set", "harvest.disturbed_mm=4"],
-                       capture_output=True, text=True, timeout=600)
+                        "--out", str(tmp_path / "redo"), "--workers", "1", "--set", "harvest.disturbed_mm=4",
+                        "--set", "harvest.trace_contacts=true"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     redone = json.loads((tmp_path / "redo" / "summary.json").read_text())["pick_log"]
     assert len(redone) == last and redone[:last - 1] == done["pick_log"][:last - 1]
-    for key in ("true_id", "status", "hold"):
-        assert redone[-1][key] == done["pick_log"][last - 1][key]
+    for key in ("true_id", "status", "hold", "peak_grip_force_N", "real_detach_s"):
+        assert redone[-1][key] == done["pick_log"][last - 1][key], key
+    assert (tmp_path / "redo" / redone[-1]["files"]["contacts"]).is_file()
+    assert "contacts" not in done["pick_log"][last - 1]["files"]   # off by default
     assert json.loads((tmp_path / "redo" / "resume.json").read_text())["config"]["harvest"]["disturbed_mm"] == 4
     assert f"pick {last} as recorded: {done['pick_log'][last - 1]['status']}" in r.stdout
 

@@ -530,6 +530,10 @@ class HarvestConfig:
         "open-loop", "open-loop: the arm replays the plan MPPI made in the master; closed-loop: MPPI re-plans every "
                      "control period from a master re-synchronised with the robot's sensing (needs mppi.engine "
                      "mujoco)", choices=("open-loop", "closed-loop"))
+    trace_contacts: bool = _field(
+        False, "write the judge's per-step trace of each pick's target, its pose and every contact on it (where on "
+               "the cap each finger touches, the casing's push), as pick_NN/contacts.npz and contacts.png "
+               "(robot/contacts.py; ground truth for a person, never read by the loop)")
 
 
 _SECTIONS: dict[str, type] = {"mushroom": MushroomConfig, "gripper": GripperConfig, "sim": SimConfig,
@@ -633,6 +637,10 @@ def check_value(key: str, value: Any, typ: Any, meta: dict[str, Any]) -> Any:
     if typ is str:
         if not isinstance(value, str) or (meta.get("choices") and value not in meta["choices"]):
             raise ConfigError(f"{key} = {value!r}: must be {allowed}")
+        return value
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r}: must be true or false")
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{key} = {value!r}: must be a number, {allowed}")
@@ -777,6 +785,9 @@ def describe() -> str:
         for f in fields(cls):
             if "doc" not in f.metadata:   # a section of sections
                 section(f.name, PERCEPTION_SECTIONS[f.name], indent + "  ")
+                continue
+            if isinstance(f.default, bool):   # YAML's spelling
+                lines.append(f"{indent}  {f.name}: {str(f.default).lower():<12} # {f.metadata['doc']} [true or false]")
                 continue
             lines.append(f"{indent}  {f.name}: {f.default!r:<12} # {f.metadata['doc']} [{_range_text(f.metadata)}]")
 

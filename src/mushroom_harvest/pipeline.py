@@ -545,6 +545,16 @@ class RunRecorder:
             pick.files["outcome"] = f"{folder.name}/outcome.png"
 
 
+    def contacts(self, pick: Pick, trace: Any, marks: list[tuple[str, float]]) -> None:
+        """The judge's contact trace of the pick's target: ``contacts.npz`` and ``contacts.png``."""
+        folder = self._folder(pick)
+        folder.mkdir(parents=True, exist_ok=True)
+        trace.save(folder / "contacts.npz", list(marks))
+        trace.plot(folder / "contacts.png", list(marks), pick.status)
+        pick.files["contacts"] = f"{folder.name}/contacts.npz"
+        pick.files["contacts_plot"] = f"{folder.name}/contacts.png"
+
+
 class HarvestLoop:
     """The harvesting loop's state and its steps (perceive, choose, plan, execute, judge): the
     real world, the camera, the grasp detector, the record of attempts by place, the picks."""
@@ -837,18 +847,34 @@ class HarvestLoop:
         before = self.judge_before()
         self.note(f"pick {pick.index + 1}: executing")
         t0 = time.perf_counter()
-        if self.cfg.harvest.uproot_control == "closed-loop":
-            executed, marks = self.closed_loop(pick, motion, log)
-        else:
-            marks = world.execute(motion.segments, log, self.frame, pick.sensed)
-            executed = world.as_run   # as commanded: a compliant close moved the hand (robot.world)
+        world.trace = self.contact_trace(pick)
+        try:
+            if self.cfg.harvest.uproot_control == "closed-loop":
+                executed, marks = self.closed_loop(pick, motion, log)
+            else:
+                marks = world.execute(motion.segments, log, self.frame, pick.sensed)
+                executed = world.as_run   # as commanded: a compliant close moved the hand (robot.world)
+        finally:
+            trace, world.trace = world.trace, None
         pick.times_s["execute_wall"] = time.perf_counter() - t0
         self._ran(pick, executed, log)
         self.sensed_verdict(pick, target.apex)
         self.judge(pick, log, marks, before)
         self.recorder.outcome(pick, log, marks, motion.uproot, self.cfg.gripper.f_safe_N)
+        if trace is not None:
+            self.recorder.contacts(pick, trace, marks)
         self.recorder.executed_plan(pick, motion.plan, dict(marks)["uproot"])
         self.note(f"pick {pick.index + 1}: {pick.status}")
+
+    def contact_trace(self, pick: Pick) -> Any:
+        """With ``harvest.trace_contacts`` and a run folder, the judge's trace of the true mushroom
+        aimed at (``robot.contacts``), else None."""
+        if not self.cfg.harvest.trace_contacts or self.recorder.out is None or pick.true_id is None:
+            return None
+        from .robot.contacts import ContactTrace
+
+        spec = next(m for m in self.truth.mushrooms if m.id == pick.true_id)
+        return ContactTrace(pick.true_id, spec.stem_height, spec.cap_height)
 
     def _ran(self, pick: Pick, executed: list[Any], log: Any) -> None:
         """Book a pick's executed segments: their durations, the arm's time, the uproot's stretch."""

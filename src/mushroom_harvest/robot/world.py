@@ -138,6 +138,7 @@ class RealWorld:
         self.rest_apex = {m.spec.id: m.apex().copy() for m in self.sim.mushrooms}
         self.q_target = PARK_Q.copy()
         self.as_run: list[Any] = []   # the segments of the last ``execute``, as commanded
+        self.trace: Any = None        # a ``contacts.ContactTrace`` the judge set: a row every physics step
         self.gripper.open()
         self.settle(0.2)
         self._record = TruthRecord()
@@ -184,6 +185,8 @@ class RealWorld:
             self.gripper.close(grip_N)
         _, freed = self.sim.step_physics()
         fingers = self._record_forces(dt)
+        if self.trace is not None:
+            self.trace.record(self)
         self._record.detached.extend(freed)
         for i in freed:
             self._record.detach_time_s[i] = self.sim.time_s
