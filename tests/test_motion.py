@@ -229,3 +229,38 @@ def test_the_arm_leaves_the_plan_for_the_lift_soon_after_its_masters_root_failed
     assert uproot_end_s(plan, CFG) == pytest.approx(0.32 + CFG.harvest.after_failure_s)
     assert uproot_end_s(plan, CFG.replace(harvest={"after_failure_s": 5.0})) == 1.5
     assert uproot_end_s(UprootPlan([], np.zeros(1), np.zeros(1), 0.06, 2.0, 1.5), CFG) == 1.5
+
+
+def test_an_arm_left_down_on_the_casing_escapes_straight_up_and_parks() -> None:
+    """A closed loop can stop with the hand down among the caps, a fingertip on the perceived
+    casing: no path may start in collision, so the park is refused; the escape lifts straight up
+    out of what the hand touches and parks, within the Panda's limits. What it did not touch at
+    its start still counts: a cap over the hand's way up refuses it."""
+    from mushroom_harvest.motion.pick import escape_segments, free_move
+
+    target = MushroomSpec(id=0, position=(0.0, 0.0, 0.0), orientation=(0, 0, 0, 1), cap_diameter=0.04,
+                          cap_height=0.02, stem_diameter=0.014, stem_height=0.02)
+    tcp = np.array([0.0, 0.0, 0.008])   # the finger tips (9 mm under the TCP) 1 mm into the casing
+    orn = top_down(tcp, 0.0).orientation
+    with _model([target]) as model:
+        q = model.ik(tcp, orn, PARK_Q, restarts=4)
+        model.ignored = {0}
+        assert "hand-casing" in model.collisions(q, 0.06, 0.0)
+        with pytest.raises(UnreachableError, match="collision"):
+            free_move(model, q, PARK_Q, CFG, "park", CFG.gripper.max_opening_m)
+        up, park = escape_segments(model, q, tcp, orn, target, CFG)
+        top = tcp_of(model.fk(up.q[-1]))
+        assert top[2] >= model.bed.casing_height + CFG.harvest.lift_clear_m - 1e-4
+        assert np.linalg.norm(top[:2] - tcp[:2]) < 5e-4          # straight up
+        assert np.abs(park.q[-1] - PARK_Q).max() < 1e-6 and park.open_to_m == CFG.gripper.max_opening_m
+        for seg in (up, park):
+            assert check_limits(seg.t, seg.q, Fractions()) == []
+    # something over the hand's way up, not touched at the start (a mushroom's cylinder 12 cm up)
+    over = MushroomSpec(id=1, position=(0.0, 0.05, 0.12), orientation=(0, 0, 0, 1), cap_diameter=0.04,
+                        cap_height=0.02, stem_diameter=0.014, stem_height=0.03)
+    with _model([target, over]) as model:
+        q = model.ik(tcp, orn, PARK_Q, restarts=4)
+        model.ignored = {0}
+        assert "hand-mushroom 1" not in model.collisions(q, None, 0.0)
+        with pytest.raises(UnreachableError, match="the escape would hit hand-mushroom 1"):
+            escape_segments(model, q, tcp, orn, target, CFG, [over])

@@ -892,7 +892,7 @@ class HarvestLoop:
         planned, the uproot re-planned every control period, then the carry planned from where the
         uproot left the arm. Returns the executed segments and their start times."""
         from .closed_loop import closed_loop_uproot
-        from .motion.pick import carry_segments, free_move
+        from .motion.pick import carry_segments, escape_segments, free_move
         from .sim.arm import ArmModel, UnreachableError
 
         world, cfg = self.world, self.cfg
@@ -919,7 +919,12 @@ class HarvestLoop:
                     carry = [free_move(model, rec.q_end, PARK_Q, cfg, "park", cfg.gripper.max_opening_m)]
                     carry[0].open_to_m = cfg.gripper.max_opening_m
                 except UnreachableError:
-                    carry = []
+                    try:   # straight up out of what the hand touches, then park (motion.pick.escape_segments)
+                        carry = escape_segments(model, rec.q_end, rec.tcp_end, rec.quat_end, target, cfg, others)
+                        pick.closed_loop["carry"] += "; the arm escaped straight up and parked"
+                    except UnreachableError as why:
+                        pick.closed_loop["carry"] += f"; the arm could not escape either ({why}): it stays"
+                        carry = []
         marks += world.execute(carry, log, self.frame, pick.sensed)
         return executed + world.as_run, marks
 

@@ -145,9 +145,9 @@ def _no_jumps(path: np.ndarray, what: str) -> None:
 
 def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.ndarray, orientation: np.ndarray,
                    cfg: Config, opening_m: float | None, what: str, margin_m: float | None = None,
-                   casing_margin_m: float | None = None) -> Segment:
+                   casing_margin_m: float | None = None, allowed: frozenset[str] = frozenset()) -> Segment:
     """A straight TCP line at fixed orientation, IK-tracked from ``q0``, collision-checked (``margin_m``;
-    ``casing_margin_m`` from the casing, default the same) and timed."""
+    ``casing_margin_m`` from the casing, default the same; the ``allowed`` pairs not counted) and timed."""
     length = float(np.linalg.norm(end - start))
     n = max(2, int(np.ceil(length / CARTESIAN_STEP_M)) + 1)
     qs = [q0]
@@ -156,7 +156,7 @@ def cartesian_line(model: ArmModel, q0: np.ndarray, start: np.ndarray, end: np.n
     path = np.array(qs)
     _no_jumps(path, what)
     for q in path[:: max(1, n // 20)]:
-        hits = model.collisions(q, opening_m, margin_m, casing_margin_m)
+        hits = [hit for hit in model.collisions(q, opening_m, margin_m, casing_margin_m) if hit not in allowed]
         if hits:
             raise UnreachableError(f"the {what} would hit {', '.join(hits)}")
     h = cfg.harvest
@@ -347,18 +347,42 @@ def lift_segment(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: n
     orientation ``end_q``) to where the hanging mushroom clears every other one; raises
     UnreachableError where the hand would touch anything on the way (the closed loop asks this
     before it hands over)."""
-    h = cfg.harvest
-    # high enough that the mushroom hanging from the fingers clears every other mushroom's top
-    hang = target.stem_height + target.cap_height
-    tops = [float(np.asarray(sp.apex)[2]) for sp in others]
-    lift_z = max(end_p[2], model.bed.casing_height + h.lift_clear_m, max(tops, default=0.0) + hang + 0.01)
-    lift_p = np.array([end_p[0], end_p[1], lift_z])
+    lift_p = np.array([end_p[0], end_p[1], _lift_z(model, end_p, target, cfg, others)])
     model.carry(None)     # the freed mushroom slides up past its neighbours: only arm and hand checked
     model.ignored = {target.id}
     # it starts where the plan left the hand, next to the neighbours: contact-free is the test (also
     # with the casing: a plan that ends with a finger on it is refused and re-planned; letting such
     # a lift go, tried once, lost a cap on a flat bed that the re-plan harvested)
     return cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "lift", margin_m=0.0)
+
+
+def _lift_z(model: ArmModel, end_p: np.ndarray, target: MushroomSpec, cfg: Config,
+            others: Sequence[MushroomSpec]) -> float:
+    """How high a lift from ``end_p`` goes: ``harvest.lift_clear_m`` above the casing, and high
+    enough that the mushroom hanging from the fingers clears every other mushroom's top."""
+    hang = target.stem_height + target.cap_height
+    tops = [float(np.asarray(sp.apex)[2]) for sp in others]
+    return max(end_p[2], model.bed.casing_height + cfg.harvest.lift_clear_m, max(tops, default=0.0) + hang + 0.01)
+
+
+def escape_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray,
+                    target: MushroomSpec, cfg: Config, others: Sequence[MushroomSpec] = ()) -> list[Segment]:
+    """The way out when the carry cannot be planned from where an uproot left the arm (a closed
+    loop that stopped with the hand down among the caps, its fingers on the perceived casing or a
+    neighbour): straight up as the lift would go, not counting what the arm already touches at
+    its start (a vertical finger moving up leaves the casing below it and slides past a cap beside
+    it; anything else met on the way refuses it), then to the park pose with the hand open. Without
+    it the arm stayed there, and every later pick of the bed started in collision and was refused.
+    Raises UnreachableError where even that is blocked."""
+    lift_p = np.array([end_p[0], end_p[1], _lift_z(model, end_p, target, cfg, others)])
+    model.carry(None)
+    model.ignored = {target.id}
+    touching = frozenset(model.collisions(q_end, None, 0.0, None))
+    up = cartesian_line(model, q_end, end_p, lift_p, end_q, cfg, None, "escape", margin_m=0.0, allowed=touching)
+    model.ignored = set()
+    park = free_move(model, up.q[-1], PARK_Q, cfg, "park", cfg.gripper.max_opening_m)
+    park.open_to_m = cfg.gripper.max_opening_m
+    return [up, park]
 
 
 def carry_segments(model: ArmModel, q_end: np.ndarray, end_p: np.ndarray, end_q: np.ndarray, grip_N: float,
