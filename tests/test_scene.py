@@ -38,11 +38,17 @@ def test_example_loads_and_apex_follows_the_contract(tmp_path: Path) -> None:
 
 
 def test_json_and_yaml_round_trip(tmp_path: Path) -> None:
-    scene = generate_bed(6, seed=1)
-    for name in ("b.yaml", "b.json"):
-        scene.save(tmp_path / name)
-        back = load_scene(tmp_path / name)
-        assert [m.to_dict() for m in back.mushrooms] == [m.to_dict() for m in scene.mushrooms]
+    """Bit for bit: a resume replays a generated bed's picks into the bed loaded from its file and
+    refuses where a mushroom ends 1 um away; a quaternion renormalised on load (the last digit of
+    one in the rough bed 6000) grew to 65 mm over five replayed picks."""
+    for scene in (generate_bed(6, seed=1), generate_bed(6, seed=6000, casing="rough", pins=8)):
+        for name in ("b.yaml", "b.json"):
+            scene.save(tmp_path / name)
+            back = load_scene(tmp_path / name)
+            assert [m.to_dict() for m in back.mushrooms] == [m.to_dict() for m in scene.mushrooms]
+            assert [m.orientation for m in back.mushrooms] == [m.orientation for m in scene.mushrooms]
+    data = {"mushrooms": [dict(EXAMPLE["mushrooms"][0], orientation=[0, 0, 0, 2])]}
+    assert scene_from_dict(data).mushrooms[0].orientation == (0.0, 0.0, 0.0, 1.0)   # still normalised
 
 
 def _bad(**changes: object) -> dict:

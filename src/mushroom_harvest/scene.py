@@ -200,7 +200,8 @@ def parse_mushroom(data: Any, where: str) -> MushroomSpec:
     norm = math.sqrt(sum(q * q for q in quat))
     if norm < 1e-9:
         raise ConfigError(f"{where}.orientation = {list(quat)}: a quaternion must not be zero")
-    quat = tuple(q / norm for q in quat)
+    if abs(norm - 1.0) > 1e-12:   # a unit quaternion as written stays bit for bit what it was (a resume's
+        quat = tuple(q / norm for q in quat)   # replay of a generated bed must start from the very same bed)
     sizes = {k: _positive(f"{where}.{k}", data[k], lo, hi) for k, (lo, hi) in _SIZE_RANGES.items()}
     if sizes["cap_height"] > MAX_CAP_HEIGHT_RATIO * sizes["cap_diameter"] + 1e-12:
         raise ConfigError(f"{where}.cap_height = {sizes['cap_height']}: must be <= {MAX_CAP_HEIGHT_RATIO} * "
