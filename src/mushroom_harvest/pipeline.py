@@ -544,7 +544,6 @@ class RunRecorder:
                       folder / "outcome.png")
             pick.files["outcome"] = f"{folder.name}/outcome.png"
 
-
     def contacts(self, pick: Pick, trace: Any, marks: list[tuple[str, float]]) -> None:
         """The judge's contact trace of the pick's target: ``contacts.npz`` and ``contacts.png``."""
         folder = self._folder(pick)
