@@ -1,0 +1,71 @@
+"""How firmly each engine's fingers hold a rooted cap against a turn of the hand (hold and twist).
+
+The contact traces of lost raised grips on rough beds (docs/beds.md) show the real world's cap
+turning some 10 deg in the fingers during the planned bend. Whether the planner's master can
+foresee that depends on how its fingers resist a turn. This puts the default mushroom, rooted,
+in each engine's master, closes the fingers on it with the given squeeze, then turns the hand
+about the world x axis (across the fingers' closing axis, the bend's direction) at 0.3 rad/s with
+the squeeze held, for 40 control periods, and records the hand's turn, the cap's tilt and whether
+the root failed. A cap that turns with the hand has tilt = turn; one that stays has tilt 0 while
+the hand turns about it. Simulated time only: the machine's load does not change the numbers.
+
+    .venv/bin/python benchmarks/grip_twist.py [--out benchmarks/results/grip_twist.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mushroom_harvest.config import Config
+from mushroom_harvest.planning.planner import ENGINES, make_master
+from mushroom_harvest.scene import single_mushroom_scene
+from mushroom_harvest.task import HAND_QUAT, Q
+
+TURN_RAD_S = 0.3
+PERIODS = 40
+
+
+def twist(engine: str, friction: float, grip_N: float) -> dict[str, object]:
+    """One hold-and-twist in ``engine``'s master; every 8th period's hand turn and cap tilt (deg)."""
+    cfg = Config().replace(mushroom={"cap_lateral_friction": friction})
+    u = make_master(engine, single_mushroom_scene(), 0, cfg, 1)
+    try:
+        u.close_on_cap(grip_N)
+        r0 = Rotation.from_quat(u.quantities()[HAND_QUAT])
+        action = np.r_[0.0, 0.0, 0.0, TURN_RAD_S, 0.0, 0.0, grip_N / cfg.gripper.f_safe_N]
+        rows = np.array([u.apply(action) for _ in range(PERIODS)])
+    finally:
+        u.close()
+    hand = np.degrees([(Rotation.from_quat(q) * r0.inv()).magnitude() for q in rows[:, HAND_QUAT]])
+    tilt = rows[:, Q["tilt_deg"]]
+    keep = slice(7, None, 8)
+    return {"engine": engine, "cap_friction": friction, "grip_N": grip_N,
+            "t_s": [round(float(t), 3) for t in (np.arange(PERIODS) + 1)[keep] * cfg.sim.control_dt_s],
+            "hand_turn_deg": [round(float(v), 2) for v in hand[keep]],
+            "cap_tilt_deg": [round(float(v), 2) for v in tilt[keep]],
+            "cap_share_of_turn": round(float(tilt[-1] / hand[-1]), 3),
+            "root_failed": bool(rows[-1, Q["attached"]] < 0.5)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="benchmarks/results/grip_twist.json")
+    args = ap.parse_args()
+    rows = [twist(e, mu, f) for e in ENGINES for mu in (0.3, 1.0) for f in (2.0, 3.0)]
+    for r in rows:
+        print(f"{r['engine']:9s} mu {r['cap_friction']:.1f} grip {r['grip_N']:.1f} N: "
+              f"hand {r['hand_turn_deg'][-1]:5.2f} deg, cap {r['cap_tilt_deg'][-1]:5.2f} deg "
+              f"({r['cap_share_of_turn']:.0%}), root failed: {r['root_failed']}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"turn_rad_s": TURN_RAD_S, "periods": PERIODS, "rows": rows}, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
