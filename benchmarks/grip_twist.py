@@ -7,7 +7,9 @@ in each engine's master, closes the fingers on it with the given squeeze, then t
 about the world x axis (across the fingers' closing axis, the bend's direction) at 0.3 rad/s with
 the squeeze held, for 40 control periods, and records the hand's turn, the cap's tilt and whether
 the root failed. A cap that turns with the hand has tilt = turn; one that stays has tilt 0 while
-the hand turns about it. Simulated time only: the machine's load does not change the numbers.
+the hand turns about it. Then, in PyBullet, a torque about x on the rooted cap with the hand
+still, held at 3 N or with the hand open (the root alone): how far the fingers let it tilt.
+Simulated time only: the machine's load does not change the numbers.
 
     .venv/bin/python benchmarks/grip_twist.py [--out benchmarks/results/grip_twist.json]
 """
@@ -52,6 +54,32 @@ def twist(engine: str, friction: float, grip_N: float) -> dict[str, object]:
             "root_failed": bool(rows[-1, Q["attached"]] < 0.5)}
 
 
+def held_torque(torque_Nm: float, grip_N: float | None) -> dict[str, object]:
+    """PyBullet only: a torque about world x on the rooted cap for 0.5 s, held in the fingers at
+    ``grip_N`` (None: the hand open, the root alone), the hand still; the cap's tilt (deg)."""
+    import pybullet
+
+    from mushroom_harvest.sim.mushroom import CAP_LINK
+
+    cfg = Config().replace(mushroom={"cap_lateral_friction": 1.0})
+    u = make_master("pybullet", single_mushroom_scene(), 0, cfg, 1)
+    try:
+        if grip_N is None:
+            u.gripper.open(cfg.gripper.max_opening_m)
+            u.sim.settle(0.3)
+        else:
+            u.close_on_cap(grip_N)
+        p, cap = u.sim.world.p, u.mushroom.body.uid
+        tilt0 = u.mushroom.axis_state()[2]
+        for _ in range(round(0.5 / cfg.sim.physics_dt_s)):
+            p.applyExternalTorque(cap, CAP_LINK, [torque_Nm, 0.0, 0.0], pybullet.WORLD_FRAME)
+            u.sim.step_physics()
+        return {"torque_Nm": torque_Nm, "grip_N": grip_N,
+                "tilt_change_deg": round(float(u.mushroom.axis_state()[2] - tilt0), 3)}
+    finally:
+        u.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="benchmarks/results/grip_twist.json")
@@ -61,9 +89,14 @@ def main() -> None:
         print(f"{r['engine']:9s} mu {r['cap_friction']:.1f} grip {r['grip_N']:.1f} N: "
               f"hand {r['hand_turn_deg'][-1]:5.2f} deg, cap {r['cap_tilt_deg'][-1]:5.2f} deg "
               f"({r['cap_share_of_turn']:.0%}), root failed: {r['root_failed']}")
+    held = [held_torque(t, g) for g in (None, 3.0) for t in (0.0, 0.0005, 0.001, 0.002)]
+    for r in held:
+        how = "open hand" if r["grip_N"] is None else "held at 3 N"
+        print(f"pybullet  torque {r['torque_Nm'] * 1e3:.1f} mN m, {how}: tilt {r['tilt_change_deg']:+.3f} deg")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"turn_rad_s": TURN_RAD_S, "periods": PERIODS, "rows": rows}, indent=2) + "\n")
+    out.write_text(json.dumps({"turn_rad_s": TURN_RAD_S, "periods": PERIODS, "rows": rows,
+                                           "held_torque_pybullet": held}, indent=2) + "\n")
     print(f"wrote {out}")
 
 
