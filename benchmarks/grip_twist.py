@@ -1,10 +1,10 @@
-"""How firmly each engine's fingers hold a rooted cap against a turn of the hand (hold and twist).
+"""How much of a turn of the hand a rooted cap held in the fingers follows, per engine (hold and twist).
 
 The contact traces of lost raised grips on rough beds (docs/beds.md) show the real world's cap
 turning some 10 deg in the fingers during the planned bend. Whether the planner's master can
 foresee that depends on how its fingers resist a turn. This puts the default mushroom, rooted,
 in each engine's master, closes the fingers on it with the given squeeze, then turns the hand
-about the world x axis (across the fingers' closing axis, the bend's direction) at 0.3 rad/s with
+about the world x axis through the TCP (across the fingers' closing axis) at 0.3 rad/s with
 the squeeze held, for 40 control periods, and records the hand's turn, the cap's tilt and whether
 the root failed. A cap that turns with the hand has tilt = turn; one that stays has tilt 0 while
 the hand turns about it. Then, in PyBullet, a torque about x on the rooted cap with the hand
@@ -95,8 +95,8 @@ def main() -> None:
         print(f"pybullet  torque {r['torque_Nm'] * 1e3:.1f} mN m, {how}: tilt {r['tilt_change_deg']:+.3f} deg")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"turn_rad_s": TURN_RAD_S, "periods": PERIODS, "rows": rows,
-                                           "held_torque_pybullet": held}, indent=2) + "\n")
+    doc = {"turn_rad_s": TURN_RAD_S, "periods": PERIODS, "rows": rows, "held_torque_pybullet": held}
+    out.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {out}")
 
 

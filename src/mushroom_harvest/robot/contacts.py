@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..mushroom.geometry import margin_height
 from ..sim.gripper import FINGERS
@@ -52,11 +51,9 @@ class ContactTrace:
 
     def record(self, world: RealWorld) -> None:
         """One row from ``world``'s state after a physics step."""
-        m = next(mm for mm in world.sim.mushrooms if mm.spec.id == self.mushroom_id)
+        m = world.sim.mushroom(self.mushroom_id)
         p, uid = world.world.p, m.body.uid
-        link = p.getLinkState(uid, CAP_LINK, computeForwardKinematics=True)
-        origin, rot = np.asarray(link[4]), Rotation.from_quat(link[5])   # the chain's frame: root, axis up
-        axis = rot.apply([0.0, 0.0, 1.0])
+        origin, axis, _ = m.axis_state()    # the stem's frame: the root point, the axis up
         row = np.full(len(COLUMNS), np.nan)
         row[_COL["t_s"]] = world.sim.time_s
         row[_COL["attached"]] = float(m.attached)
