@@ -9,6 +9,7 @@ from typing import Any
 import mujoco
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from mushroom_harvest.config import Config
 from mushroom_harvest.mjsim import experiments as mj_experiments
@@ -19,7 +20,7 @@ from mushroom_harvest.scene import Scene, default_mushroom, generate_bed, single
 from mushroom_harvest.sim import experiments as bullet_experiments
 from mushroom_harvest.sim.experiments import measure_stiffness
 from mushroom_harvest.sim.world import BedSim
-from mushroom_harvest.task import Q
+from mushroom_harvest.task import HAND_QUAT, Q
 
 RAMPS = {"pybullet": bullet_experiments.ramp_load, "mujoco": mj_experiments.ramp_load}
 SIZES = {"45mm": default_mushroom(),
@@ -89,6 +90,37 @@ def test_ab_window_pure_vertical_pull_at_safe_force(engine: str, friction: float
             assert rise > 0.025            # ... and the cap came with it
         else:
             assert rise < 0.002            # ... and the cap stayed
+    finally:
+        u.close()
+
+
+@pytest.mark.parametrize(("engine", "impedance", "rigid"), [("pybullet", None, True), ("mujoco", 0.999, True),
+                                                          ("mujoco", None, False)])
+def test_a_held_rooted_cap_turns_with_the_hand_only_where_the_holds_give(engine: str, impedance: float | None,
+                                                                         rigid: bool) -> None:
+    """The hand turns about 6 deg about the world x axis through the TCP (across the fingers'
+    closing axis), holding the rooted default cap at friction 1.0 and 3 N. The root turns about its
+    base, some 30 mm below the grip, so a cap that followed the hand would carry its grip point
+    about 3 mm sideways, through a finger and the hand's rack. With rigid constraints (PyBullet's;
+    MuJoCo's at ``mujoco.hold_impedance`` 0.999) the cap stays and the pads turn about it: it
+    follows less than a fifth of the turn. MuJoCo's default impedance lets the root's base and
+    the fingers give, and the cap follows more than half (documented in docs/beds.md)."""
+    cfg = Config().replace(mushroom={"cap_lateral_friction": 1.0})
+    if impedance is not None:
+        cfg = cfg.replace(mujoco={"hold_impedance": impedance})
+    u = make_master(engine, single_mushroom_scene(), 0, cfg, 1)
+    try:
+        grip_N = 3.0
+        u.close_on_cap(grip_N)
+        r0 = Rotation.from_quat(u.quantities()[HAND_QUAT])
+        turn = np.r_[0.0, 0.0, 0.0, 0.3, 0.0, 0.0, grip_N / cfg.gripper.f_safe_N]
+        for _ in range(40):
+            q = u.apply(turn)
+        hand_deg = np.degrees((Rotation.from_quat(q[HAND_QUAT]) * r0.inv()).magnitude())
+        assert hand_deg > 5.5
+        assert u.attached
+        share = q[Q["tilt_deg"]] / hand_deg
+        assert (share < 0.2) if rigid else (share > 0.5)
     finally:
         u.close()
 

@@ -259,6 +259,12 @@ class MujocoConfig:
         0.005, "physics step of MuJoCo's sampling rollouts (s); the master steps at sim.physics_dt_s. 0 = "
                "mppi.rollout_physics_dt_s. 5 ms passes the same fidelity test against the 1 ms master as PyBullet's "
                "2 ms (stresses within 10% of S_y, the cap within 0.5 mm); 10 ms does not", 0.0, 0.1, lo_open=False)
+    hold_impedance: float = _field(
+        0.0, "impedance of MuJoCo's hard equalities (the casing's hold on each root's base, the hand's weld, the "
+             "fingers' rack), solimp dmin = dmax, the rack then on the holds' time constant too; 0: MuJoCo's own "
+             "(0.95, the rack at 20 ms), under which a rooted cap held in the fingers turns with the hand where "
+             "PyBullet's stays (benchmarks/grip_twist.py); 0.999 matches PyBullet's hold but harvested no more "
+             "rough-bed caps (docs/beds.md)", 0.0, 0.9999, lo_open=False)
 
 
 # ----------------------------------------------------------------------------- perception

@@ -46,6 +46,18 @@ Contacts
     they agree within 1%.
     noslip iterations and a higher ``impratio`` (100) were tried and changed neither the
     slip tests nor that lag, at 10-30% more time per step.
+    The equalities meant to be rigid (the casing's hold on a root's base, the hand's weld to the
+    arm) share that time constant, at MuJoCo's default impedance; the fingers' rack has MuJoCo's
+    defaults throughout (20 ms). ``mujoco.hold_impedance`` > 0 gives all three that impedance
+    (``solimp`` dmin = dmax) and the rack the shared time constant. A constraint of impedance d
+    gives under a steady load by (1 - d) / d times what its time constant alone would let it
+    (MuJoCo mixes the accelerations, d of the reference and 1 - d of the unconstrained one), 52x
+    less at 0.999 than at the default 0.95. At the defaults a rooted cap held in the fingers while
+    the hand turned across the closing axis pushed its root's base up to 1.6 mm sideways and
+    the fingers' midpoint up to 0.8 mm, and turned with the hand (36-88% of a 6 deg turn), where PyBullet's
+    rigid constraints keep it in place and the pads turn about it (2-12%); at 0.999 the master's
+    cap follows 2-6%, at the same cost per step (``benchmarks/grip_twist.py``). Its plans
+    harvested no more ready caps on the rough beds (docs/beds.md), so the default stays.
     The touch sensor reads every contact within 2 mm of a pad's inner face, and, recorded by
     ``mujoco.rollout``, the forces of the last physics step (computed from the state before it).
 """
@@ -119,8 +131,8 @@ class UprootModel:
         return d
 
 
-def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solref: list[float], bed: Bed
-              ) -> tuple[RootStiffness, np.ndarray, np.ndarray]:
+def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solref: list[float], bed: Bed,
+              hard: dict[str, list[float]]) -> tuple[RootStiffness, np.ndarray, np.ndarray]:
     mat = m.material_config(cfg.mushroom)
     k = root_stiffness(m.stem_diameter, mat)
     props = m.mass_properties(mat)
@@ -171,7 +183,7 @@ def _mushroom(spec_mj: mujoco.MjSpec, m: MushroomSpec, cfg: Config, i: int, solr
                              biastype=mujoco.mjtBias.mjBIAS_NONE, ctrllimited=True, ctrlrange=[0.0, 1.0])
     for j in range(2):  # the casing holds the root's base: its sideways slides at 0 while attached
         spec_mj.add_equality(name=f"root_{i}_hold{j}", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,
-                             name1=f"root_{i}_j{j}", data=[0.0] * 12, solref=solref)
+                             name1=f"root_{i}_j{j}", data=[0.0] * 12, **hard)
     return k, kp, rest
 
 
@@ -274,6 +286,10 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     master's (MuJoCo stiffens a constraint no further than its step allows)."""
     tc = 2.0 * physics_dt_s if hold_timeconst_s is None else max(hold_timeconst_s, 2.0 * physics_dt_s)
     solref = [tc, 1.0]
+    imp = cfg.mujoco.hold_impedance
+    # the equalities meant to be rigid: MuJoCo's impedance (the rack also its time constant), or one given
+    hard = {"solref": solref} if imp == 0.0 else {"solref": solref, "solimp": [imp, imp, 0.001, 0.5, 2.0]}
+    rack = {} if imp == 0.0 else hard
     s = mujoco.MjSpec()
     s.modelname = "uproot"
     o = s.option
@@ -287,7 +303,7 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     o.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
     bed = scene.bed
     add_casing(s, bed, cfg, solref)
-    stiff = [_mushroom(s, m, cfg, i, solref, bed) for i, m in enumerate(scene.mushrooms)]
+    stiff = [_mushroom(s, m, cfg, i, solref, bed, hard) for i, m in enumerate(scene.mushrooms)]
 
     g = cfg.gripper
     pos, quat = hand_pose
@@ -317,9 +333,10 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
         s.add_sensor(name=f"touch_{name}", type=mujoco.mjtSensor.mjSENS_TOUCH, objtype=mujoco.mjtObj.mjOBJ_SITE,
                      objname=f"pad_{name}")
     s.add_equality(name="finger_coupling", type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT,
-                   name1="finger_left_slide", name2="finger_right_slide", data=[0.0, 1.0] + [0.0] * 10)
+                   name1="finger_left_slide", name2="finger_right_slide", data=[0.0, 1.0] + [0.0] * 10,
+                   **rack)
     s.add_equality(name="hand_weld", type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
-                   name1="hand", name2="flange_target", solref=solref, data=WELD_AT_START)
+                   name1="hand", name2="flange_target", data=WELD_AT_START, **hard)
     _contact_pairs(s, scene, cfg, solref)
     model = s.compile()
 
