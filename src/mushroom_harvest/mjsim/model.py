@@ -52,12 +52,12 @@ Contacts
     (``solimp`` dmin = dmax) and the rack the shared time constant. A constraint of impedance d
     gives under a steady load by (1 - d) / d times what its time constant alone would let it
     (MuJoCo mixes the accelerations, d of the reference and 1 - d of the unconstrained one), 52x
-    less at 0.999 than at the default 0.95. At the defaults a rooted cap held in the fingers while
-    the hand turned across the closing axis pushed its root's base up to 1.6 mm sideways and
-    the fingers' midpoint up to 0.8 mm, and turned with the hand (36-88% of a 6 deg turn), where PyBullet's
-    rigid constraints keep it in place and the pads turn about it (2-12%); at 0.999 the master's
-    cap follows 2-6%, at the same cost per step (``benchmarks/grip_twist.py``). Its plans
-    harvested no more ready caps on the rough beds (docs/beds.md), so the default stays.
+    less at 0.999 than at the default 0.95. At the defaults a rooted cap held in the fingers
+    while the hand turned across the closing axis pushed its root's base up to 1.6 mm sideways
+    and the fingers' midpoint up to 0.8 mm, and turned with the hand (36-88% of a 6 deg turn),
+    where PyBullet's rigid constraints keep it in place and the pads turn about it (2-12%); at
+    0.999 the master's cap follows 2-6%, at the same cost per step (``benchmarks/grip_twist.py``).
+    Its plans harvested no more ready caps on the rough beds (docs/beds.md), so the default stays.
     The touch sensor reads every contact within 2 mm of a pad's inner face, and, recorded by
     ``mujoco.rollout``, the forces of the last physics step (computed from the state before it).
 """
@@ -287,7 +287,8 @@ def build_uproot_model(scene: Scene, cfg: Config, hand_pose: tuple[np.ndarray, n
     tc = 2.0 * physics_dt_s if hold_timeconst_s is None else max(hold_timeconst_s, 2.0 * physics_dt_s)
     solref = [tc, 1.0]
     imp = cfg.mujoco.hold_impedance
-    # the equalities meant to be rigid: MuJoCo's impedance (the rack also its time constant), or one given
+    # the equalities meant to be rigid: at 0, MuJoCo's default impedance (and for the rack MuJoCo's default
+    # time constant too); else the given impedance on all three
     hard = {"solref": solref} if imp == 0.0 else {"solref": solref, "solimp": [imp, imp, 0.001, 0.5, 2.0]}
     rack = {} if imp == 0.0 else hard
     s = mujoco.MjSpec()
