@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -77,32 +76,21 @@ def _mujoco_give_mm(u: object) -> dict[str, float]:
 
 
 def step_cost(impedances: list[float], samples: int = 12, horizon: int = 20, repeats: int = 15) -> dict[str, object]:
-    """MuJoCo's rollout cost per control step at each ``mujoco.hold_impedance`` (one thread, the
-    fingers on the default cap, the hand still), the cases interleaved so that a shared machine's
-    load falls on each alike; the best of ``repeats`` each, and each against the first."""
-    sims = {}
-    for imp in impedances:
-        cfg = Config().replace(mushroom={"cap_lateral_friction": 0.3}, mujoco={"hold_impedance": imp})
-        u = make_master("mujoco", single_mushroom_scene(), 0, cfg, 1)
-        u.close_on_cap()
-        actions = np.zeros((samples, horizon, 7))
-        actions[..., 6] = u.start_grip_N / cfg.gripper.f_safe_N
-        u.rollouts(actions)
-        sims[imp] = (u, actions)
+    """MuJoCo's rollout cost per control step at each ``mujoco.hold_impedance``, measured as
+    ``benchmarks/planner.py`` measures it (``step_cost_us``: one thread, the fingers on the default
+    cap, the hand still), the cases interleaved so that a shared machine's load falls on each
+    alike; the best of ``repeats`` each, and each against the first."""
+    from planner import step_cost_us  # benchmarks/planner.py, beside this script
+
     best = {imp: np.inf for imp in impedances}
-    try:
-        for _ in range(repeats):
-            for imp, (u, actions) in sims.items():
-                t0 = time.perf_counter()
-                u.rollouts(actions)
-                best[imp] = min(best[imp], time.perf_counter() - t0)
-    finally:
-        for u, _ in sims.values():
-            u.close()
-    us = {imp: best[imp] / (samples * horizon) * 1e6 for imp in impedances}
+    for _ in range(repeats):
+        for imp in impedances:
+            cfg = Config().replace(mushroom={"cap_lateral_friction": 0.3}, mujoco={"hold_impedance": imp})
+            us = step_cost_us("mujoco", cfg, samples, horizon, repeats=1)["us_per_control_step"]
+            best[imp] = min(best[imp], us)
     return {"samples": samples, "horizon": horizon,
-            "rows": [{"hold_impedance": imp, "us_per_control_step": round(us[imp], 1),
-                      "vs_first": round(us[imp] / us[impedances[0]], 3)} for imp in impedances]}
+            "rows": [{"hold_impedance": imp, "us_per_control_step": round(best[imp], 1),
+                      "vs_first": round(best[imp] / best[impedances[0]], 3)} for imp in impedances]}
 
 
 def held_torque(torque_Nm: float, grip_N: float | None) -> dict[str, object]:
