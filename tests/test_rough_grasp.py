@@ -6,13 +6,14 @@ the selective counts summed over beds (``evaluate.selective_totals``)."""
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from mushroom_harvest.casing import grid_casing
-from mushroom_harvest.config import Config, ConfigError
+from mushroom_harvest.config import Config, ConfigError, load_config
 from mushroom_harvest.evaluate import aggregate, selective_totals
 from mushroom_harvest.hand import top_down
 from mushroom_harvest.motion.pick import casing_grip_height, grasp_yaw, unmodelled_points
@@ -91,6 +92,28 @@ def test_grasp_yaw_prefers_the_lowest_grip():
     assert height == pytest.approx(off_step, abs=1e-4)
     close_dir = np.array([-np.sin(yaw), np.cos(yaw)])
     assert abs(close_dir[1]) > 0.95
+
+
+THIN_FINGERTIPS = Path(__file__).resolve().parents[1] / "configs" / "thin_fingertips.yaml"
+
+
+def test_thin_fingertips_hold_a_sunk_cap_lower_where_the_casing_rises_off_its_rim():
+    """The casing 3 mm higher from 30-32 mm off the cap's axis, the fingers closing across the step:
+    the Franka fingers (outer faces 25-33 mm out) stand over it and hold the cap 3 mm higher than
+    the thin fingertips (25-29 mm), which clear it; and in PyBullet the raised hand of the thin
+    configuration stands its clearance off the casing (the engine's fingers follow the file)."""
+    thin = load_config(THIN_FINGERTIPS)
+    assert (thin.gripper.finger_width_m, thin.gripper.finger_thickness_m) == (0.012, 0.004)
+    bed = _bed(step_m=0.003, step_from_x_m=0.031)   # (the step rises between the samples at 30 and 32 mm)
+    opening = grasp_opening_m(SUNK)
+    across_x = np.pi / 2   # closing along x
+    franka, _ = casing_grip_height(SUNK, bed, across_x, opening, CFG)
+    slim, _ = casing_grip_height(SUNK, bed, across_x, opening, thin)
+    assert franka is not None and slim is not None
+    assert franka - slim == pytest.approx(0.003, abs=2e-4)
+    h = thin.harvest
+    with ArmModel(thin, Pose.of((h.arm_base_x_m, h.arm_base_y_m, h.arm_base_z_m)), bed, [SUNK]) as model:
+        assert _hand_casing_gap_m(model, slim, across_x) == pytest.approx(h.finger_casing_clearance_m, abs=4e-4)
 
 
 def test_grip_height_travels_with_the_spec():

@@ -1,0 +1,23 @@
+# Fingertips for rough beds, an option measured and not the default: 12 mm wide and 4 mm thick at
+# the pads (the Franka hand's own fingers are 20 mm by 8 mm), everything else as configured.
+#
+#   mushroom-harvest harvest --scene bed.yaml --config configs/thin_fingertips.yaml ...
+#
+# Why: on a rough casing the open fingers' tips keep harvest.finger_casing_clearance_m above the
+# casing under them, so where the casing stands high beside a partly sunk cap the hand holds it
+# higher up its rim; raised more than ~6.5 mm, flat plates bear on the band's top edge and the dome,
+# and the cap is mostly lost on the way up. Thinner, narrower tips stand nearer the rim, where the
+# casing is lower: of the 156 ready caps of the three held-out rough sets, 7 then need a raise
+# above 6.5 mm, against 18 with the Franka fingers (benchmarks/grip_raise.py).
+#
+# Measured on those sets (benchmarks/harvest.py --rough 8 --seed 2|3|4 with these two values):
+# 141 of 156 ready caps harvested (135 with the Franka fingers), but 184 of 192 small ones left
+# standing (191), 0 bruised; the flat beds' envelope check unchanged (10/10, 51/51). README and
+# docs/beds.md ("Fingertips") give the sets one by one.
+#
+# The gripper's geometry in both engines, the arm's collision model and the grasp's footprint all
+# follow these two values. A real hand needs fingertips of this size (3D-printed, say) with pads of
+# the configured friction.
+gripper:
+  finger_width_m: 0.012
+  finger_thickness_m: 0.004
