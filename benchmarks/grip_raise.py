@@ -1,0 +1,142 @@
+"""How high up its rim the hand must hold each ready cap of the held-out rough beds, per finger shape.
+
+    .venv/bin/python benchmarks/grip_raise.py [--sets 2 3 4] [--runs DIR ...] \
+        [--out benchmarks/results/grip_raise.json]
+
+On a rough casing the open fingers' tips keep ``harvest.finger_casing_clearance_m`` above the
+casing under them (``motion.pick.casing_grip_height``), so where the casing stands high beside a
+sunk cap the hand holds it higher up its rim than the middle of the band: its "raise". Flat plates
+raised far up a sunk cap bear on the top of the band and the dome, and the cap is lost far more
+often (docs/beds.md). For every ready cap of the beds ``benchmarks/harvest.py --rough 8 --seed S``
+generates (seeds ``(S + 2) * 1000 + b``, the true beds), this computes the lowest raise over the
+twelve yaws 15 deg apart that the loop tries (``motion.pick.grasp_yaw``; a yaw and its twin
+share the fingers' footprint), for each finger shape:
+
+- ``franka``: the configured fingers (the Franka hand's: 20 mm wide, 8 mm thick) and clearance (2 mm);
+- ``thin``: ``configs/thin_fingertips.yaml`` (fingertips 12 mm wide and 4 mm thick);
+- ``thin_1mm``: those fingertips 1 mm above the casing instead of 2 mm.
+
+``--runs``: harvest run folders (``runs/benchmark_harvest/<name>/seed<S>/rough``, the ``bed_NNN``
+folders below them); in each, the first pick at each ready cap is counted by the raise the loop
+held it at (from its perceived casing): harvested on that pick, harvested later, or not. Geometry
+only: no physics runs here (a few seconds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from mushroom_harvest.config import Config, load_config
+from mushroom_harvest.motion.pick import YAW_STEP_RAD, casing_grip_height
+from mushroom_harvest.scene import Scene, generate_bed, load_scene, sink_depth_m
+from mushroom_harvest.task import grasp_opening_m, grip_height
+
+THIN = Path(__file__).resolve().parents[1] / "configs" / "thin_fingertips.yaml"
+BANDS_MM = (0.5, 5.0, 6.5)   # raise bands: none, up to 5 mm, 5-6.5 mm, more
+BAND_NAMES = ("none", f"{BANDS_MM[0]:g}-{BANDS_MM[1]:g} mm", f"{BANDS_MM[1]:g}-{BANDS_MM[2]:g} mm",
+              f"> {BANDS_MM[2]:g} mm", "refused")
+
+
+def band(raise_mm: float | None) -> str:
+    """The raise's band name (BAND_NAMES); "refused" where no yaw fits."""
+    if raise_mm is None:
+        return BAND_NAMES[-1]
+    return BAND_NAMES[int(np.searchsorted(BANDS_MM, raise_mm))]
+
+
+def lowest_raise_mm(scene: Scene, spec, cfg: Config) -> float | None:
+    """The lowest raise (mm) over the loop's twelve yaws; None where every yaw is refused."""
+    default = grip_height(replace(spec, grip_height_m=None))
+    best = None
+    for k in range(12):
+        h, _ = casing_grip_height(spec, scene.bed, k * YAW_STEP_RAD, grasp_opening_m(spec), cfg)
+        if h is not None and (best is None or h < best):
+            best = h
+    return None if best is None else round((best - default) * 1e3, 2)
+
+
+def rough_beds(set_seed: int, beds: int = 8, pins: int = 8) -> list[tuple[str, Scene]]:
+    """The beds ``benchmarks/harvest.py --rough beds --seed set_seed`` harvests (evaluate_beds)."""
+    seed = set_seed + 2
+    rng = np.random.default_rng(seed)
+    sizes = [int(rng.integers(4, 9)) for _ in range(beds)]
+    return [(f"{seed * 1000 + b}", generate_bed(n, seed * 1000 + b, casing="rough", pins=pins))
+            for b, n in enumerate(sizes)]
+
+
+def join_run(root: Path, min_d: float) -> dict[str, object]:
+    """First picks at each ready cap of one run's bed folders, by the raise the loop held it at."""
+    out = {b: {"first_picks": 0, "harvested_first": 0, "harvested_later": 0} for b in BAND_NAMES[:-1]}
+    picks = []
+    for bed in sorted(Path(root).glob("bed_*")):
+        summary = json.loads((bed / "summary.json").read_text())
+        scene = load_scene(bed / "bed.yaml")
+        ready = {m.id for m in scene.mushrooms if m.cap_diameter >= min_d}
+        seen: dict[int, dict] = {}
+        for p in summary["pick_log"]:
+            tid = p.get("true_id")
+            if tid in ready and tid not in seen and p.get("hold"):
+                seen[tid] = p
+        later = {p.get("true_id") for p in summary["pick_log"] if p["status"] == "harvested"}
+        for tid, p in seen.items():
+            raised = float(p["hold"]["raised_mm"])
+            first = p["status"] == "harvested"
+            row = out[band(raised)]
+            row["first_picks"] += 1
+            row["harvested_first"] += first
+            row["harvested_later"] += (not first) and tid in later
+            picks.append({"bed": bed.name, "true_id": tid, "raised_mm": raised, "status": p["status"]})
+    return {"by_raise": out, "picks": picks}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--sets", type=int, nargs="+", default=[2, 3, 4], help="harvest.py --seed values")
+    ap.add_argument("--runs", type=Path, nargs="*", default=[], help="harvest run folders to join outcomes from")
+    ap.add_argument("--out", default="benchmarks/results/grip_raise.json")
+    args = ap.parse_args()
+    base = Config()
+    thin = load_config(THIN)
+    variants = {"franka": base, "thin": thin,
+                "thin_1mm": thin.replace(harvest={"finger_casing_clearance_m": 0.001})}
+    min_d = base.harvest.min_cap_diameter_m
+    caps = []
+    for s in args.sets:
+        for name, scene in rough_beds(s):
+            for m in scene.mushrooms:
+                if m.cap_diameter < min_d:
+                    continue
+                row = {"set": s, "bed_seed": int(name), "id": m.id, "cap_diameter_mm": round(m.cap_diameter * 1e3, 1),
+                       "sink_mm": round(sink_depth_m(scene.bed, m) * 1e3, 2)}
+                for v, cfg in variants.items():
+                    row[f"raise_mm_{v}"] = lowest_raise_mm(scene, m, cfg)
+                caps.append(row)
+    summary = {}
+    for v in variants:
+        counts = {b: 0 for b in BAND_NAMES}
+        for c in caps:
+            counts[band(c[f"raise_mm_{v}"])] += 1
+        raises = [c[f"raise_mm_{v}"] for c in caps]
+        raised = [r for r in raises if r is not None and r > BANDS_MM[0]]
+        summary[v] = {"ready_caps": len(caps), "by_raise": counts,
+                      "median_raise_of_raised_mm": round(float(np.median(raised)), 2) if raised else None}
+    fingers = {v: {"finger_width_m": c.gripper.finger_width_m, "finger_thickness_m": c.gripper.finger_thickness_m,
+                   "finger_casing_clearance_m": c.harvest.finger_casing_clearance_m} for v, c in variants.items()}
+    result = {"benchmark": "grip_raise", "sets": args.sets, "variants": fingers, "bands_mm": BANDS_MM,
+              "summary": summary, "caps": caps}
+    if args.runs:
+        # named by their last three folders (<run>/seed<S>/rough), not by where they lie here
+        result["runs"] = {"/".join(Path(r).parts[-3:]): join_run(r, min_d) for r in args.runs}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    runs = {r: v["by_raise"] for r, v in result.get("runs", {}).items()}
+    print(json.dumps({"summary": summary, **({"runs": runs} if runs else {})}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
