@@ -8,9 +8,9 @@ casing under them (``motion.pick.casing_grip_height``), so where the casing stan
 sunk cap the hand holds it higher up its rim than the middle of the band: its "raise". Flat plates
 raised far up a sunk cap bear on the top of the band and the dome, and the cap is lost far more
 often (docs/beds.md). For every ready cap of the beds ``benchmarks/harvest.py --rough 8 --seed S``
-generates (seeds ``(S + 2) * 1000 + b``, the true beds), this computes the lowest raise over the
-twelve yaws 15 deg apart that the loop tries (``motion.pick.grasp_yaw``; a yaw and its twin
-share the fingers' footprint), for each finger shape:
+generates (seeds ``(S + 2) * 1000 + b``, the true beds), this computes the lowest raise over
+twelve yaws 15 deg apart from 0 (``motion.pick.grasp_yaw`` tries the same steps about the
+detector's yaw; a yaw and its twin share the fingers' footprint), for each finger shape:
 
 - ``franka``: the configured fingers (the Franka hand's: 20 mm wide, 8 mm thick) and clearance (2 mm);
 - ``thin``: ``configs/thin_fingertips.yaml`` (fingertips 12 mm wide and 4 mm thick);
