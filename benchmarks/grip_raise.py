@@ -33,7 +33,7 @@ import numpy as np
 
 from mushroom_harvest.config import Config, load_config
 from mushroom_harvest.motion.pick import YAW_STEP_RAD, casing_grip_height
-from mushroom_harvest.scene import Scene, generate_bed, load_scene, sink_depth_m
+from mushroom_harvest.scene import MushroomSpec, Scene, generate_bed, load_scene, sink_depth_m
 from mushroom_harvest.task import grasp_opening_m, grip_height
 
 THIN = Path(__file__).resolve().parents[1] / "configs" / "thin_fingertips.yaml"
@@ -49,7 +49,7 @@ def band(raise_mm: float | None) -> str:
     return BAND_NAMES[int(np.searchsorted(BANDS_MM, raise_mm))]
 
 
-def lowest_raise_mm(scene: Scene, spec, cfg: Config) -> float | None:
+def lowest_raise_mm(scene: Scene, spec: MushroomSpec, cfg: Config) -> float | None:
     """The lowest raise (mm) over the loop's twelve yaws; None where every yaw is refused."""
     default = grip_height(replace(spec, grip_height_m=None))
     best = None
