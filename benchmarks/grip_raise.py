@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from mushroom_harvest.config import Config, load_config
+from mushroom_harvest.evaluate import bed_plan, bed_scene
 from mushroom_harvest.motion.pick import YAW_STEP_RAD, casing_grip_height
-from mushroom_harvest.scene import MushroomSpec, Scene, generate_bed, load_scene, sink_depth_m
+from mushroom_harvest.scene import MushroomSpec, Scene, load_scene, sink_depth_m
 from mushroom_harvest.task import grasp_opening_m, grip_height
 
 THIN = Path(__file__).resolve().parents[1] / "configs" / "thin_fingertips.yaml"
@@ -60,13 +61,12 @@ def lowest_raise_mm(scene: Scene, spec: MushroomSpec, cfg: Config) -> float | No
     return None if best is None else round((best - default) * 1e3, 2)
 
 
-def rough_beds(set_seed: int, beds: int = 8, pins: int = 8) -> list[tuple[str, Scene]]:
-    """The beds ``benchmarks/harvest.py --rough beds --seed set_seed`` harvests (evaluate_beds)."""
-    seed = set_seed + 2
-    rng = np.random.default_rng(seed)
-    sizes = [int(rng.integers(4, 9)) for _ in range(beds)]
-    return [(f"{seed * 1000 + b}", generate_bed(n, seed * 1000 + b, casing="rough", pins=pins))
-            for b, n in enumerate(sizes)]
+def rough_beds(set_seed: int, beds: int = 8, pins: int = 8) -> list[tuple[int, Scene]]:
+    """(bed seed, bed) of what ``benchmarks/harvest.py --rough beds --seed set_seed`` harvests
+    (its ``evaluate_beds`` call: seed ``set_seed + 2``, 4-8 ready caps, ``pins`` pins)."""
+    options = {"casing": "rough", "pins": pins}
+    return [(bed_seed, bed_scene(n, bed_seed, bed_options=options))
+            for n, bed_seed in bed_plan(beds, set_seed + 2, min_mushrooms=4, max_mushrooms=8)]
 
 
 def join_run(root: Path, min_d: float) -> dict[str, object]:
@@ -107,11 +107,11 @@ def main() -> None:
     min_d = base.harvest.min_cap_diameter_m
     caps = []
     for s in args.sets:
-        for name, scene in rough_beds(s):
+        for bed_seed, scene in rough_beds(s):
             for m in scene.mushrooms:
                 if m.cap_diameter < min_d:
                     continue
-                row = {"set": s, "bed_seed": int(name), "id": m.id, "cap_diameter_mm": round(m.cap_diameter * 1e3, 1),
+                row = {"set": s, "bed_seed": bed_seed, "id": m.id, "cap_diameter_mm": round(m.cap_diameter * 1e3, 1),
                        "sink_mm": round(sink_depth_m(scene.bed, m) * 1e3, 2)}
                 for v, cfg in variants.items():
                     row[f"raise_mm_{v}"] = lowest_raise_mm(scene, m, cfg)

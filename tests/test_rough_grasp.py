@@ -38,9 +38,9 @@ def _bed(step_m: float = 0.0, step_from_x_m: float = 0.03) -> Bed:
     return Bed(casing=grid_casing(SPACING_M, relief))
 
 
-def _model(bed: Bed) -> ArmModel:
-    h = CFG.harvest
-    return ArmModel(CFG, Pose.of((h.arm_base_x_m, h.arm_base_y_m, h.arm_base_z_m)), bed, [SUNK])
+def _model(bed: Bed, cfg: Config = CFG) -> ArmModel:
+    h = cfg.harvest
+    return ArmModel(cfg, Pose.of((h.arm_base_x_m, h.arm_base_y_m, h.arm_base_z_m)), bed, [SUNK])
 
 
 def _hand_casing_gap_m(model: ArmModel, height_m: float, yaw: float) -> float:
@@ -111,9 +111,9 @@ def test_thin_fingertips_hold_a_sunk_cap_lower_where_the_casing_rises_off_its_ri
     slim, _ = casing_grip_height(SUNK, bed, across_x, opening, thin)
     assert franka is not None and slim is not None
     assert franka - slim == pytest.approx(0.003, abs=2e-4)
-    h = thin.harvest
-    with ArmModel(thin, Pose.of((h.arm_base_x_m, h.arm_base_y_m, h.arm_base_z_m)), bed, [SUNK]) as model:
-        assert _hand_casing_gap_m(model, slim, across_x) == pytest.approx(h.finger_casing_clearance_m, abs=4e-4)
+    with _model(bed, thin) as model:
+        assert _hand_casing_gap_m(model, slim, across_x) == pytest.approx(thin.harvest.finger_casing_clearance_m,
+                                                                          abs=4e-4)
 
 
 def test_grip_height_travels_with_the_spec():

@@ -92,21 +92,18 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
     summaries come back here and are aggregated in bed order, so which bed finishes first never
     changes ``eval.json`` and ``eval.png``, written here. ``echo(summary, folder)``: each bed as
     it finishes (``summary["bed"]`` its index)."""
-    import numpy as np
-
     from .parallel import check_ray, run_tasks
     from .report.harvest import plot_eval, write_json
 
     ray = check_ray(ray)
     parallel = ray is not None or (bed_workers or 1) > 1
-    rng = np.random.default_rng(seed)
-    sizes = [1 if singles else int(rng.integers(min_mushrooms, max_mushrooms + 1)) for _ in range(beds)]
+    plan = bed_plan(beds, seed, singles, min_mushrooms, max_mushrooms)
     where = Path(root).absolute() if parallel else Path(root)   # a task's working folder need not be this one's
     per_bed_workers = workers if workers is not None or not parallel else 1
     argv = list(sys.argv)
     threads = 1 if parallel else None   # Open3D's too: one CPU per bed (and the same scan every time: threads.py)
-    jobs = [(cfg, b, beds, n, seed * 1000 + b, singles, where / f"bed_{b:03d}", per_bed_workers, not parallel, argv,
-             threads, bed_options) for b, n in enumerate(sizes)]
+    jobs = [(cfg, b, beds, n, bed_seed, singles, where / f"bed_{b:03d}", per_bed_workers, not parallel, argv,
+             threads, bed_options) for b, (n, bed_seed) in enumerate(plan)]
     cpus = bed_workers or ((os.cpu_count() or 1) if ray is not None else 1)
     per_bed: list[dict[str, Any] | None] = [None] * beds
     for b, summary in run_tasks(bed_task, jobs, workers=cpus, ray=ray):
@@ -120,6 +117,23 @@ def evaluate_beds(cfg: Config, beds: int, seed: int, root: Path, singles: bool =
     write_json(root / "eval.json", agg)
     plot_eval(done, root / "eval.png")
     return agg
+
+
+def bed_plan(beds: int, seed: int, singles: bool = False, min_mushrooms: int = 5,
+             max_mushrooms: int = 12) -> list[tuple[int, int]]:
+    """``evaluate_beds``'s beds as (mushrooms, bed seed): each count drawn in turn from ``seed``'s
+    generator (1 for singles), bed b generated from seed ``seed * 1000 + b`` (``bed_scene``)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    sizes = [1 if singles else int(rng.integers(min_mushrooms, max_mushrooms + 1)) for _ in range(beds)]
+    return [(n, seed * 1000 + b) for b, n in enumerate(sizes)]
+
+
+def bed_scene(n: int, bed_seed: int, singles: bool = False, bed_options: dict[str, Any] | None = None) -> Scene:
+    """One of ``evaluate_beds``'s beds (``bed_plan``): a single mushroom's bed has no clusters."""
+    options = bed_options or {}
+    return generate_bed(n, bed_seed, **({"cluster_probability": 0.0, **options} if singles else options))
 
 
 def bed_task(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, folder: Path,
@@ -141,8 +155,7 @@ def _bed(cfg: Config, b: int, beds: int, n: int, bed_seed: int, singles: bool, f
          workers: int | None, live: bool, argv: list[str] | None, bed_options: dict[str, Any]) -> dict[str, Any]:
     from .provenance import RUN_FILE, run_record, write_run_json
 
-    options = {"cluster_probability": 0.0, **bed_options} if singles else bed_options
-    scene = generate_bed(n, bed_seed, **options)
+    scene = bed_scene(n, bed_seed, singles, bed_options)
     folder.mkdir(parents=True, exist_ok=True)
     scene.save(folder / "bed.yaml")
     t0, status = time.perf_counter(), "failed"
