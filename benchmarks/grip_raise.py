@@ -18,8 +18,12 @@ detector's yaw; a yaw and its twin share the fingers' footprint), for each finge
 
 ``--runs``: harvest run folders (``runs/benchmark_harvest/<name>/seed<S>/rough``, the ``bed_NNN``
 folders below them); in each, the first pick at each ready cap is counted by the raise the loop
-held it at (from its perceived casing): harvested on that pick, harvested later, or not. Geometry
-only: no physics runs here (a few seconds).
+held it at (from its perceived casing): harvested on that pick, harvested later, or not. For each
+raised first pick it also gives what the true bed asks of the true cap at the loop's yaw (with the
+run's own fingers) and the lowest the true bed allows over the twelve yaws: the first against the
+held raise is how far perception moved the grip, the second against the first what the loop's
+choice of yaw cost (neighbours, undetected pins and lost caps rule yaws out; the lowest raise here
+looks at the casing alone). Geometry only: no physics runs here (a few seconds).
 """
 
 from __future__ import annotations
@@ -69,13 +73,25 @@ def rough_beds(set_seed: int, beds: int = 8, pins: int = 8) -> list[tuple[int, S
             for n, bed_seed in bed_plan(beds, set_seed + 2, min_mushrooms=4, max_mushrooms=8)]
 
 
+def true_raise_mm(scene: Scene, spec: MushroomSpec, yaw_rad: float, cfg: Config) -> float | None:
+    """The raise the true casing asks of the true ``spec`` at ``yaw_rad`` (mm); None where refused."""
+    h, _ = casing_grip_height(spec, scene.bed, yaw_rad, grasp_opening_m(spec), cfg)
+    return None if h is None else round((h - grip_height(replace(spec, grip_height_m=None))) * 1e3, 2)
+
+
 def join_run(root: Path, min_d: float) -> dict[str, object]:
-    """First picks at each ready cap of one run's bed folders, by the raise the loop held it at."""
+    """First picks at each ready cap of one run's bed folders, by the raise the loop held it at;
+    and, for each raised one, what the true bed asked at the loop's yaw and at the best of the
+    twelve (with the run's own fingers): the first against the held raise is the perceived
+    casing's error under the fingers, the second against the first what the yaw cost."""
     out = {b: {"first_picks": 0, "harvested_first": 0, "harvested_later": 0} for b in BAND_NAMES[:-1]}
     picks = []
+    true_minus_held, yaw_cost, refused_by_truth = [], [], 0
     for bed in sorted(Path(root).glob("bed_*")):
         summary = json.loads((bed / "summary.json").read_text())
         scene = load_scene(bed / "bed.yaml")
+        cfg = Config.from_dict(json.loads((bed / "resume.json").read_text())["config"], where=str(bed))
+        specs = {m.id: m for m in scene.mushrooms}
         ready = {m.id for m in scene.mushrooms if m.cap_diameter >= min_d}
         seen: dict[int, dict] = {}
         for p in summary["pick_log"]:
@@ -90,8 +106,28 @@ def join_run(root: Path, min_d: float) -> dict[str, object]:
             row["first_picks"] += 1
             row["harvested_first"] += first
             row["harvested_later"] += (not first) and tid in later
-            picks.append({"bed": bed.name, "true_id": tid, "raised_mm": raised, "status": p["status"]})
-    return {"by_raise": out, "picks": picks}
+            row = {"bed": bed.name, "true_id": tid, "raised_mm": raised, "status": p["status"]}
+            if raised > BANDS_MM[0]:
+                at_yaw = true_raise_mm(scene, specs[tid], np.radians(p["hold"]["yaw_deg"]), cfg)
+                lowest = lowest_raise_mm(scene, specs[tid], cfg)
+                row.update(true_raise_at_yaw_mm=at_yaw, true_lowest_raise_mm=lowest)
+                if at_yaw is None:
+                    refused_by_truth += 1
+                else:
+                    true_minus_held.append(at_yaw - raised)
+                    if lowest is not None:
+                        yaw_cost.append(at_yaw - lowest)
+            picks.append(row)
+
+    def median(v: list[float]) -> float | None:
+        return round(float(np.median(v)), 2) if v else None
+
+    raised_summary = {"picks": len(true_minus_held) + refused_by_truth,
+                      "refused_by_the_truth_at_that_yaw": refused_by_truth,
+                      "true_minus_held_mm": {"median": median(true_minus_held),
+                                             "max": round(max(true_minus_held), 2) if true_minus_held else None},
+                      "yaw_cost_mm": {"median": median(yaw_cost), "over_1mm": sum(c > 1.0 for c in yaw_cost)}}
+    return {"by_raise": out, "raised_first_picks": raised_summary, "picks": picks}
 
 
 def main() -> None:
@@ -134,7 +170,8 @@ def main() -> None:
         result["runs"] = {"/".join(Path(r).parts[-3:]): join_run(r, min_d) for r in args.runs}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2))
-    runs = {r: v["by_raise"] for r, v in result.get("runs", {}).items()}
+    runs = {r: {"by_raise": v["by_raise"], "raised_first_picks": v["raised_first_picks"]}
+            for r, v in result.get("runs", {}).items()}
     print(json.dumps({"summary": summary, **({"runs": runs} if runs else {})}, indent=2))
 
 
