@@ -12,9 +12,10 @@ generates (seeds ``(S + 2) * 1000 + b``, the true beds), this computes the lowes
 twelve yaws 15 deg apart from 0 (``motion.pick.grasp_yaw`` tries the same steps about the
 detector's yaw; a yaw and its twin share the fingers' footprint), for each finger shape:
 
-- ``franka``: the configured fingers (the Franka hand's: 20 mm wide, 8 mm thick) and clearance (2 mm);
-- ``thin``: ``configs/thin_fingertips.yaml`` (fingertips 12 mm wide and 4 mm thick);
-- ``thin_1mm``: those fingertips 1 mm above the casing instead of 2 mm.
+- ``franka_2mm``, ``franka_1mm``: the configured fingers (the Franka hand's: 20 mm wide, 8 mm
+  thick), their tips 2 mm and 1 mm above the casing (``harvest.finger_casing_clearance_m``);
+- ``thin_2mm``, ``thin_1mm``: ``configs/thin_fingertips.yaml``'s fingertips (12 mm wide, 4 mm
+  thick), 2 mm and 1 mm above it.
 
 ``--runs``: harvest run folders (``runs/benchmark_harvest/<name>/seed<S>/rough``, the ``bed_NNN``
 folders below them); in each, the first pick at each ready cap is counted by the raise the loop
@@ -138,8 +139,8 @@ def main() -> None:
     args = ap.parse_args()
     base = Config()
     thin = load_config(THIN)
-    variants = {"franka": base, "thin": thin,
-                "thin_1mm": thin.replace(harvest={"finger_casing_clearance_m": 0.001})}
+    variants = {f"{name}_{mm}mm": cfg.replace(harvest={"finger_casing_clearance_m": mm * 1e-3})
+                for name, cfg in (("franka", base), ("thin", thin)) for mm in (2, 1)}
     min_d = base.harvest.min_cap_diameter_m
     caps = []
     for s in args.sets:

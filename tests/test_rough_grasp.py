@@ -64,8 +64,8 @@ def test_raised_grip_clears_the_casing_in_the_physics_model():
     bed = _bed()
     height, why = casing_grip_height(SUNK, bed, 0.0, grasp_opening_m(SUNK), CFG)
     assert height is not None, why
-    assert height > grip_height(SUNK) + 0.003
     clearance = CFG.harvest.finger_casing_clearance_m
+    assert height == pytest.approx(grip_height(SUNK) + 0.002 + clearance, abs=1e-9)   # the tips 2 mm under, raised
     with _model(bed) as model:
         assert _hand_casing_gap_m(model, height, 0.0) == pytest.approx(clearance, abs=4e-4)
         assert _hand_casing_gap_m(model, grip_height(SUNK), 0.0) < 0.0
@@ -104,10 +104,11 @@ def test_thin_fingertips_hold_a_sunk_cap_lower_where_the_casing_rises_off_its_ri
     configuration stands its clearance off the casing (the engine's fingers follow the file)."""
     thin = load_config(THIN_FINGERTIPS)
     assert (thin.gripper.finger_width_m, thin.gripper.finger_thickness_m) == (0.012, 0.004)
+    franka_cfg = CFG.replace(harvest={"finger_casing_clearance_m": thin.harvest.finger_casing_clearance_m})
     bed = _bed(step_m=0.003, step_from_x_m=0.031)   # (the step rises between the samples at 30 and 32 mm)
     opening = grasp_opening_m(SUNK)
     across_x = np.pi / 2   # closing along x
-    franka, _ = casing_grip_height(SUNK, bed, across_x, opening, CFG)
+    franka, _ = casing_grip_height(SUNK, bed, across_x, opening, franka_cfg)   # the same clearance
     slim, _ = casing_grip_height(SUNK, bed, across_x, opening, thin)
     assert franka is not None and slim is not None
     assert franka - slim == pytest.approx(0.003, abs=2e-4)

@@ -517,9 +517,11 @@ class HarvestConfig:
     collision_margin_m: float = _field(0.005, "clearance the free-space motions keep from obstacles (m)", 0.0, 0.1,
                                        lo_open=False)
     finger_casing_clearance_m: float = _field(
-        0.002, "at the grasp and on the descent the finger tips keep this from the perceived casing (m): on a rough "
+        0.001, "at the grasp and on the descent the finger tips keep this from the perceived casing (m): on a rough "
                "casing that stands close under them the hand holds the cap higher up its rim (the flat fingers still "
-               "bear on the rim's vertical band), never so high that they would not reach the band", 0.0, 0.05,
+               "bear on the rim's vertical band), never so high that they would not reach the band. 1 mm: on the three "
+               "held-out rough sets 142 of 156 ready caps harvested and 188 of 192 small ones left standing, against "
+               "135 and 191 at 2 mm, 0 bruised either way (docs/beds.md, 'How close the fingertips come')", 0.0, 0.05,
         lo_open=False)
     min_cap_diameter_m: float = _field(
         0.032, "a detected cap is ready to pick (detections' ready: true) from this diameter on (m). A grower's rule: "
