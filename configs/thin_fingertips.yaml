@@ -12,8 +12,9 @@
 #
 # Measured on those sets (benchmarks/harvest.py --rough 8 --seed 2|3|4 with these two values):
 # 141 of 156 ready caps harvested (the Franka fingers: 135 at 2 mm, 142 at 1 mm, the default now),
-# but 184 of 192 small ones left standing (191 and 188), 0 bruised; the flat beds' envelope check unchanged (10/10, 51/51). README and
-# docs/beds.md ("How close the fingertips come to the casing") give the sets one by one.
+# but 184 of 192 small ones left standing (191 and 188), 0 bruised; the flat beds' envelope check
+# 10/10 and 51/51 at commit 0292dbd (the Franka fingers: 51/51 at 3024e2b, 50/51 at 3c0f35a).
+# README and docs/beds.md ("How close the fingertips come to the casing") give the sets one by one.
 #
 # The gripper's geometry in both engines, the arm's collision model and the grasp's footprint all
 # follow these two values. A real hand needs fingertips of this size (3D-printed, say) with pads of
