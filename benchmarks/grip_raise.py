@@ -55,15 +55,16 @@ def band(raise_mm: float | None) -> str:
     return BAND_NAMES[int(np.searchsorted(BANDS_MM, raise_mm))]
 
 
+def raise_mm(scene: Scene, spec: MushroomSpec, yaw_rad: float, cfg: Config) -> float | None:
+    """The raise ``scene``'s casing asks of ``spec`` at ``yaw_rad`` (mm); None where refused."""
+    h, _ = casing_grip_height(spec, scene.bed, yaw_rad, grasp_opening_m(spec), cfg)
+    return None if h is None else round((h - grip_height(replace(spec, grip_height_m=None))) * 1e3, 2)
+
+
 def lowest_raise_mm(scene: Scene, spec: MushroomSpec, cfg: Config) -> float | None:
     """The lowest raise (mm) over the loop's twelve yaws; None where every yaw is refused."""
-    default = grip_height(replace(spec, grip_height_m=None))
-    best = None
-    for k in range(12):
-        h, _ = casing_grip_height(spec, scene.bed, k * YAW_STEP_RAD, grasp_opening_m(spec), cfg)
-        if h is not None and (best is None or h < best):
-            best = h
-    return None if best is None else round((best - default) * 1e3, 2)
+    raises = [r for k in range(12) if (r := raise_mm(scene, spec, k * YAW_STEP_RAD, cfg)) is not None]
+    return min(raises) if raises else None
 
 
 def rough_beds(set_seed: int, beds: int = 8, pins: int = 8) -> list[tuple[int, Scene]]:
@@ -72,12 +73,6 @@ def rough_beds(set_seed: int, beds: int = 8, pins: int = 8) -> list[tuple[int, S
     options = {"casing": "rough", "pins": pins}
     return [(bed_seed, bed_scene(n, bed_seed, bed_options=options))
             for n, bed_seed in bed_plan(beds, set_seed + 2, min_mushrooms=4, max_mushrooms=8)]
-
-
-def true_raise_mm(scene: Scene, spec: MushroomSpec, yaw_rad: float, cfg: Config) -> float | None:
-    """The raise the true casing asks of the true ``spec`` at ``yaw_rad`` (mm); None where refused."""
-    h, _ = casing_grip_height(spec, scene.bed, yaw_rad, grasp_opening_m(spec), cfg)
-    return None if h is None else round((h - grip_height(replace(spec, grip_height_m=None))) * 1e3, 2)
 
 
 def join_run(root: Path, min_d: float) -> dict[str, object]:
@@ -103,13 +98,13 @@ def join_run(root: Path, min_d: float) -> dict[str, object]:
         for tid, p in seen.items():
             raised = float(p["hold"]["raised_mm"])
             first = p["status"] == "harvested"
-            row = out[band(raised)]
-            row["first_picks"] += 1
-            row["harvested_first"] += first
-            row["harvested_later"] += (not first) and tid in later
+            counts = out[band(raised)]
+            counts["first_picks"] += 1
+            counts["harvested_first"] += first
+            counts["harvested_later"] += (not first) and tid in later
             row = {"bed": bed.name, "true_id": tid, "raised_mm": raised, "status": p["status"]}
             if raised > BANDS_MM[0]:
-                at_yaw = true_raise_mm(scene, specs[tid], np.radians(p["hold"]["yaw_deg"]), cfg)
+                at_yaw = raise_mm(scene, specs[tid], np.radians(p["hold"]["yaw_deg"]), cfg)
                 lowest = lowest_raise_mm(scene, specs[tid], cfg)
                 row.update(true_raise_at_yaw_mm=at_yaw, true_lowest_raise_mm=lowest)
                 if at_yaw is None:
